@@ -1,0 +1,3 @@
+from geograph_cli.cli.main import run
+
+run()
