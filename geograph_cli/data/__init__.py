@@ -1,0 +1,1 @@
+"""Datasets in: readers for Pasadena VOC, COCO and plain geotagged folders, the prepared index."""
