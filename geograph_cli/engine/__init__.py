@@ -1,0 +1,1 @@
+"""Training and inference engines: batches of scenes, the training loop, batch mapping."""
