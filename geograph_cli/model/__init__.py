@@ -1,0 +1,1 @@
+"""The EfficientDet-style detector: backbone, BiFPN, heads, anchors, losses, decoding."""
