@@ -154,7 +154,8 @@ def test_haversine_known_values() -> None:
     assert haversine_m(0.0, 0.0, 1.0, 0.0) == pytest.approx(2 * math.pi * 6_371_000 / 360)
     assert haversine_m(10.0, 20.0, 10.0, 20.0) == 0.0
     # Symmetric and across the antimeridian.
-    assert haversine_m(0.0, 179.9, 0.0, -179.9) == pytest.approx(haversine_m(0.0, -179.9, 0.0, 179.9))
+    east_to_west = haversine_m(0.0, 179.9, 0.0, -179.9)
+    assert east_to_west == pytest.approx(haversine_m(0.0, -179.9, 0.0, 179.9))
     assert haversine_m(0.0, 179.9, 0.0, -179.9) == pytest.approx(0.2 * 111_194.93, rel=1e-4)
 
 
@@ -198,7 +199,8 @@ def test_triangulation_noisy_error_matches_uncertainty() -> None:
     sigma = 1.0
     errors, predicted = [], []
     for _ in range(500):
-        t = triangulate_rays(origins, _rays_to(target, origins, sigma, rng), bearing_sigma_deg=sigma)
+        az = _rays_to(target, origins, sigma, rng)
+        t = triangulate_rays(origins, az, bearing_sigma_deg=sigma)
         assert t.ok
         errors.append(math.hypot(t.east - target[0], t.north - target[1]))
         predicted.append(t.uncertainty_m)
