@@ -1,0 +1,292 @@
+"""Geo-localisation metrics: matching predicted map objects to true ones on the ground.
+
+Two families of figures, all distances haversine metres with R = 6,371,000 m (paper eq. 5):
+
+- the error of matched objects (mean absolute distance, the paper's "geo-localisation
+  error", plus median and 90th percentile);
+- map precision / recall / F1 at a distance threshold (2, 4 and 8 m by default), with the
+  greedy protocol of the Pasadena urban-trees evaluation (Wegner et al.).
+
+Greedy protocol, exactly:
+
+1. Predictions are visited in decreasing score. Equal scores keep their input order (a
+   stable sort), so the result never depends on the sort implementation.
+2. Each prediction takes the nearest *unmatched* true object within ``max_dist_m``
+   (difficult or not). Two true objects at exactly the same distance: the lower index wins.
+3. A prediction that took a non-difficult object is a true positive. One that took a
+   difficult object is ignored (neither TP nor FP). One that found no unmatched object in
+   range is ignored if a difficult object lies in range (a duplicate on an object we do not
+   score, as in PASCAL VOC), and is otherwise a false positive.
+4. Recall counts only non-difficult true objects: FN = non-difficult objects left unmatched.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from geograph_cli.geometry import LocalFrame, haversine_m
+
+TP, FP, IGNORED = 1, 0, -1
+
+# The local frame is exact for distances from its centre only; over a city (a few km) other
+# distances differ by far less than this factor, so KD-tree candidates use a padded radius
+# and the haversine distance makes the final decision.
+_RADIUS_PAD = 1.01
+
+
+@dataclass(frozen=True)
+class Matching:
+    """The outcome of greedy matching of P predictions to T true objects.
+
+    pred_status (P,): TP (1), FP (0) or IGNORED (-1); pred_true (P,): index of the true
+    object each prediction took, -1 if none; distance_m (P,): distance to it (nan if none);
+    true_pred (T,): index of the prediction that took each true object, -1 if none;
+    true_difficult (T,): the difficult flags used.
+    """
+
+    pred_status: np.ndarray
+    pred_true: np.ndarray
+    distance_m: np.ndarray
+    true_pred: np.ndarray
+    true_difficult: np.ndarray
+    max_dist_m: float
+
+    @property
+    def n_tp(self) -> int:
+        return int(np.sum(self.pred_status == TP))
+
+    @property
+    def n_fp(self) -> int:
+        return int(np.sum(self.pred_status == FP))
+
+    @property
+    def n_fn(self) -> int:
+        return int(np.sum((self.true_pred < 0) & ~self.true_difficult))
+
+    @property
+    def tp_distances_m(self) -> np.ndarray:
+        """Distances (metres) of the true-positive matches, in prediction order."""
+        return self.distance_m[self.pred_status == TP]
+
+
+@dataclass(frozen=True)
+class ErrorStats:
+    """Distance statistics in metres over n matched objects (nan when n == 0)."""
+
+    n: int
+    mean_m: float
+    median_m: float
+    p90_m: float
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {"n": self.n, "mean_m": self.mean_m, "median_m": self.median_m,
+                "p90_m": self.p90_m}
+
+
+@dataclass(frozen=True)
+class ThresholdMetrics:
+    """Precision, recall and F1 of the map at one distance threshold (metres)."""
+
+    max_dist_m: float
+    n_tp: int
+    n_fp: int
+    n_fn: int
+    precision: float
+    recall: float
+    f1: float
+
+    def to_dict(self) -> dict[str, float | int]:
+        return {"max_dist_m": self.max_dist_m, "tp": self.n_tp, "fp": self.n_fp,
+                "fn": self.n_fn, "precision": self.precision, "recall": self.recall,
+                "f1": self.f1}
+
+
+@dataclass(frozen=True)
+class MapMetrics:
+    """Per-threshold P/R/F1 plus the error of the matches at ``error_max_dist_m``."""
+
+    thresholds: tuple[ThresholdMetrics, ...]
+    error: ErrorStats
+    error_max_dist_m: float
+    n_pred: int
+    n_true: int
+    n_difficult: int
+
+    def at(self, max_dist_m: float) -> ThresholdMetrics:
+        """The figures at one of the evaluated thresholds."""
+        for t in self.thresholds:
+            if np.isclose(t.max_dist_m, max_dist_m):
+                return t
+        raise KeyError(f"threshold {max_dist_m} m was not evaluated")
+
+    def to_dict(self) -> dict[str, object]:
+        return {"n_pred": self.n_pred, "n_true": self.n_true, "n_difficult": self.n_difficult,
+                "thresholds": [t.to_dict() for t in self.thresholds],
+                "error_max_dist_m": self.error_max_dist_m, "error": self.error.to_dict()}
+
+
+@dataclass(frozen=True)
+class PRCurve:
+    """Precision and recall after each scored (non-ignored) prediction, in score order.
+
+    scores, precision, recall: (K,); average_precision: all-point interpolated area.
+    """
+
+    scores: np.ndarray
+    precision: np.ndarray
+    recall: np.ndarray
+    average_precision: float
+
+
+def _as_1d(name: str, values: np.ndarray | Sequence[float], dtype: type = float) -> np.ndarray:
+    arr = np.asarray(values, dtype=dtype).reshape(-1)
+    if dtype is float and not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains non-finite values")
+    return arr
+
+
+def _check_same_length(**arrays: np.ndarray) -> None:
+    lengths = {name: len(a) for name, a in arrays.items()}
+    if len(set(lengths.values())) > 1:
+        raise ValueError(f"arrays differ in length: {lengths}")
+
+
+def _ratio(num: float, den: float) -> float:
+    return float(num) / den if den > 0 else 0.0
+
+
+def match_greedy(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarray,
+                 true_lat: np.ndarray, true_lon: np.ndarray,
+                 true_difficult: np.ndarray | None = None,
+                 max_dist_m: float = 4.0) -> Matching:
+    """Greedy score-order matching of predictions to true objects (module docstring).
+
+    pred_* (P,), true_* (T,): degrees; pred_score (P,): higher is more confident;
+    true_difficult (T,) bool, default all False; max_dist_m: metres, inclusive.
+    """
+    pred_lat, pred_lon = _as_1d("pred_lat", pred_lat), _as_1d("pred_lon", pred_lon)
+    pred_score = _as_1d("pred_score", pred_score)
+    true_lat, true_lon = _as_1d("true_lat", true_lat), _as_1d("true_lon", true_lon)
+    difficult = (np.zeros(len(true_lat), dtype=bool) if true_difficult is None
+                 else np.asarray(true_difficult, dtype=bool).reshape(-1))
+    _check_same_length(pred_lat=pred_lat, pred_lon=pred_lon, pred_score=pred_score)
+    _check_same_length(true_lat=true_lat, true_lon=true_lon, true_difficult=difficult)
+    if not max_dist_m > 0:
+        raise ValueError(f"max_dist_m must be positive (got {max_dist_m})")
+    n_pred, n_true = len(pred_lat), len(true_lat)
+    status = np.full(n_pred, FP, dtype=int)
+    pred_true = np.full(n_pred, -1, dtype=int)
+    distance = np.full(n_pred, np.nan)
+    true_pred = np.full(n_true, -1, dtype=int)
+    if n_pred == 0 or n_true == 0:
+        return Matching(status, pred_true, distance, true_pred, difficult, float(max_dist_m))
+
+    frame = LocalFrame.around(np.concatenate([pred_lat, true_lat]),
+                              np.concatenate([pred_lon, true_lon]))
+    pe, pn = frame.to_local(pred_lat, pred_lon)
+    te, tn = frame.to_local(true_lat, true_lon)
+    tree = cKDTree(np.column_stack([te, tn]))
+    near = tree.query_ball_point(np.column_stack([pe, pn]), r=max_dist_m * _RADIUS_PAD + 0.01)
+
+    order = np.argsort(-pred_score, kind="stable")
+    for p in order:
+        cand = np.asarray(sorted(near[p]), dtype=int)
+        if len(cand) == 0:
+            continue
+        d = haversine_m(pred_lat[p], pred_lon[p], true_lat[cand], true_lon[cand])
+        in_range = d <= max_dist_m
+        cand, d = cand[in_range], d[in_range]
+        free = true_pred[cand] < 0
+        if np.any(free):
+            # argmin returns the first minimum and cand is ascending: lower index wins ties.
+            k = int(np.argmin(np.where(free, d, np.inf)))
+            t = int(cand[k])
+            true_pred[t] = p
+            pred_true[p] = t
+            distance[p] = d[k]
+            status[p] = IGNORED if difficult[t] else TP
+        elif np.any(difficult[cand]):
+            status[p] = IGNORED
+    return Matching(status, pred_true, distance, true_pred, difficult, float(max_dist_m))
+
+
+def error_stats(distances_m: np.ndarray) -> ErrorStats:
+    """Mean, median and 90th percentile of distances (metres); nan for an empty input."""
+    d = np.asarray(distances_m, dtype=float).reshape(-1)
+    if len(d) == 0:
+        return ErrorStats(0, float("nan"), float("nan"), float("nan"))
+    return ErrorStats(len(d), float(np.mean(d)), float(np.median(d)),
+                      float(np.percentile(d, 90)))
+
+
+def paired_error(pred_lat: np.ndarray, pred_lon: np.ndarray,
+                 true_lat: np.ndarray, true_lon: np.ndarray) -> ErrorStats:
+    """Error stats of predictions already paired with their true objects (paper eq. 5).
+
+    All inputs (M,) degrees; element k of pred is compared with element k of true.
+    """
+    pred_lat, pred_lon = _as_1d("pred_lat", pred_lat), _as_1d("pred_lon", pred_lon)
+    true_lat, true_lon = _as_1d("true_lat", true_lat), _as_1d("true_lon", true_lon)
+    _check_same_length(pred_lat=pred_lat, pred_lon=pred_lon, true_lat=true_lat,
+                       true_lon=true_lon)
+    return error_stats(haversine_m(pred_lat, pred_lon, true_lat, true_lon))
+
+
+def threshold_metrics(matching: Matching) -> ThresholdMetrics:
+    """Precision = TP / (TP + FP), recall = TP / non-difficult true objects, and F1."""
+    tp, fp, fn = matching.n_tp, matching.n_fp, matching.n_fn
+    precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
+    f1 = _ratio(2 * precision * recall, precision + recall)
+    return ThresholdMetrics(matching.max_dist_m, tp, fp, fn, precision, recall, f1)
+
+
+def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarray,
+                true_lat: np.ndarray, true_lon: np.ndarray,
+                true_difficult: np.ndarray | None = None,
+                thresholds: Sequence[float] = (2.0, 4.0, 8.0),
+                max_dist: float = 4.0) -> MapMetrics:
+    """P/R/F1 of a predicted map at each threshold (metres) and the error at ``max_dist``.
+
+    The error stats are over the true-positive matches made with threshold ``max_dist``.
+    """
+    per_threshold = tuple(
+        threshold_metrics(match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon,
+                                       true_difficult, float(t)))
+        for t in thresholds)
+    at_max = match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon, true_difficult,
+                          float(max_dist))
+    return MapMetrics(per_threshold, error_stats(at_max.tp_distances_m), float(max_dist),
+                      len(np.atleast_1d(pred_lat)), len(at_max.true_difficult),
+                      int(np.sum(at_max.true_difficult)))
+
+
+def average_precision(precision: np.ndarray, recall: np.ndarray) -> float:
+    """All-point interpolated area under a precision/recall curve (recall ascending).
+
+    Precision is replaced by its running maximum from the right (the VOC 2010+ rule), and
+    summed over each step in recall starting from recall 0.
+    """
+    if len(precision) == 0:
+        return 0.0
+    p = np.maximum.accumulate(np.asarray(precision, dtype=float)[::-1])[::-1]
+    r = np.concatenate([[0.0], np.asarray(recall, dtype=float)])
+    return float(np.sum(np.diff(r) * p))
+
+
+def precision_recall_curve(matching: Matching, pred_score: np.ndarray) -> PRCurve:
+    """Precision/recall as the score threshold falls, for one matching (ignored skipped)."""
+    pred_score = _as_1d("pred_score", pred_score)
+    order = np.argsort(-pred_score, kind="stable")
+    status = matching.pred_status[order]
+    kept = status != IGNORED
+    status, scores = status[kept], pred_score[order][kept]
+    tp = np.cumsum(status == TP)
+    fp = np.cumsum(status == FP)
+    n_pos = int(np.sum(~matching.true_difficult))
+    precision = tp / np.maximum(tp + fp, 1)
+    recall = tp / n_pos if n_pos > 0 else np.zeros(len(tp))
+    return PRCurve(scores, precision, recall, average_precision(precision, recall))
