@@ -1,0 +1,82 @@
+"""Checkpoints that rebuild their model alone: weights, the model config, training state.
+
+A checkpoint is one ``torch.save`` file holding plain data only (tensors, dicts, lists,
+numbers, strings), so it loads with ``weights_only=True``. It is written to a temporary
+file beside the target and renamed, so an interrupted save never leaves a broken file.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from geograph_cli import __version__
+from geograph_cli.errors import RunError
+
+CHECKPOINT_FORMAT = 1
+BEST_NAME = "best.pt"
+LAST_NAME = "last.pt"
+
+
+@dataclass
+class Checkpoint:
+    """What a checkpoint holds; model_config is the model config's to_dict()."""
+
+    model_kind: str
+    model_config: dict[str, Any]
+    model_state: dict[str, torch.Tensor]
+    optimizer_state: dict[str, Any] | None = None
+    epoch: int = 0
+    step: int = 0
+    train_config: dict[str, Any] = field(default_factory=dict)
+    metrics: dict[str, float] = field(default_factory=dict)
+    rng_state: dict[str, Any] = field(default_factory=dict)
+    classes: list[str] = field(default_factory=list)
+    geograph_version: str = __version__
+    format: int = CHECKPOINT_FORMAT
+
+
+def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
+    """Write ckpt to path atomically (temporary file + rename)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.close(fd)
+    try:
+        torch.save(ckpt.__dict__, tmp)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def resolve_checkpoint(model: Path) -> Path:
+    """A run folder (its best.pt, else last.pt) or a checkpoint file -> the file to load."""
+    if model.is_dir():
+        for name in (BEST_NAME, LAST_NAME):
+            if (model / name).is_file():
+                return model / name
+        raise RunError(f"{model}: no {BEST_NAME} or {LAST_NAME} in this run folder")
+    if not model.is_file():
+        raise RunError(f"{model}: no such checkpoint or run folder")
+    return model
+
+
+def load_checkpoint(path: Path) -> Checkpoint:
+    """Read a checkpoint file; RunError naming the file if it is not one of ours."""
+    try:
+        raw = torch.load(path, map_location="cpu", weights_only=True)
+    except Exception as exc:  # torch raises many types for a file that is not a checkpoint
+        raise RunError(f"{path}: not a readable GeoGraph checkpoint ({exc.__class__.__name__})"
+                       ) from exc
+    if not isinstance(raw, dict) or "model_kind" not in raw or "model_state" not in raw:
+        raise RunError(f"{path}: not a GeoGraph checkpoint")
+    if raw.get("format") != CHECKPOINT_FORMAT:
+        raise RunError(f"{path}: checkpoint format {raw.get('format')} is not supported "
+                       f"(this geograph {__version__} reads format {CHECKPOINT_FORMAT})")
+    known = set(Checkpoint.__dataclass_fields__)
+    return Checkpoint(**{k: v for k, v in raw.items() if k in known})
