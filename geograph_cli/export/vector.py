@@ -1,0 +1,193 @@
+"""Writing map layers (objects, detections, cameras, rays) as GeoPackage or GeoJSON.
+
+Every layer is EPSG:4326 (lon, lat). A write goes to a temporary folder beside the target
+and is moved into place with ``os.replace`` only once every file is complete, so a crash
+or a full disk never leaves a half-written map behind.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import tempfile
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+
+import geopandas as gpd
+import numpy as np
+import pyogrio.errors
+import shapely
+
+from geograph_cli.errors import RunError, UsageError
+
+CRS = "EPSG:4326"
+SUFFIXES = {".gpkg": "GPKG", ".geojson": "GeoJSON"}
+PRIMARY_LAYER = "objects"
+_LAYER_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
+_WRITE_ERRORS = (OSError, pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError,
+                 pyogrio.errors.FieldError, pyogrio.errors.GeometryError,
+                 pyogrio.errors.FeatureError)
+
+
+def layer_paths(path: Path, layer_names: Sequence[str], all_layers: bool = False
+                ) -> dict[str, Path]:
+    """The file each layer goes to: one GeoPackage for all, or GeoJSON files.
+
+    GeoJSON holds one layer: the ``objects`` layer (else the first) goes to ``path``; with
+    all_layers every layer goes to ``<stem>.<layer>.geojson`` beside it.
+    """
+    suffix = path.suffix.lower()
+    if suffix not in SUFFIXES:
+        raise UsageError(f"{path}: unsupported map format {path.suffix or '(none)'} "
+                         f"(use {' or '.join(SUFFIXES)})")
+    if not layer_names:
+        raise ValueError("no layers to write")
+    if suffix == ".gpkg":
+        return {name: path for name in layer_names}
+    if all_layers:
+        return {name: path.with_name(f"{path.stem}.{name}{path.suffix}") for name in layer_names}
+    first = PRIMARY_LAYER if PRIMARY_LAYER in layer_names else layer_names[0]
+    return {first: path}
+
+
+def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: bool = False,
+                 all_layers: bool = False) -> list[Path]:
+    """Write layers to ``path`` (.gpkg: all in one file; .geojson: see layer_paths).
+
+    Returns the files written. Raises UsageError for an existing target without
+    overwrite, RunError when the writer fails (nothing is left behind then).
+    """
+    path = Path(path)
+    for name in layers:
+        if not _LAYER_NAME.match(name):
+            raise ValueError(f"layer name {name!r} must be a plain identifier")
+    targets = layer_paths(path, list(layers), all_layers)
+    for target in sorted(set(targets.values())):
+        if target.is_dir():
+            raise UsageError(f"{target} is a folder, not a file")
+        if target.exists() and not overwrite:
+            raise UsageError(f"{target} exists (use --overwrite to replace it)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    driver = SUFFIXES[path.suffix.lower()]
+    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        staged: dict[Path, Path] = {}
+        for name, target in targets.items():
+            tmp = staged.setdefault(target, staging / target.name)
+            frame = _in_wgs84(layers[name])
+            try:
+                frame.to_file(tmp, layer=name, driver=driver, engine="pyogrio")
+            except _WRITE_ERRORS as exc:
+                raise RunError(f"could not write layer {name!r} to {target}: {exc}") from exc
+        for target, tmp in staged.items():
+            os.replace(tmp, target)
+        return sorted(staged)
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)
+
+
+def _in_wgs84(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
+    """The layer in EPSG:4326 (a layer without a CRS is taken to be in it already)."""
+    if frame.crs is None:
+        return frame.set_crs(CRS)
+    return frame if frame.crs.to_epsg() == 4326 else frame.to_crs(CRS)
+
+
+def _column(values: object, n: int, dtype: type | str, name: str) -> np.ndarray:
+    """values broadcast to (n,) with dtype; a scalar repeats."""
+    arr = np.asarray(values, dtype=dtype)
+    if arr.ndim == 0:
+        return np.full(n, arr.item(), dtype=dtype)
+    arr = arr.reshape(-1)
+    if len(arr) != n:
+        raise ValueError(f"column {name!r} has {len(arr)} values for {n} features")
+    return arr
+
+
+def _finite_or_nan(values: np.ndarray) -> np.ndarray:
+    """Infinite floats as NaN: GeoJSON has no infinity and NaN reads back as missing."""
+    out = np.asarray(values, dtype=float).copy()
+    out[~np.isfinite(out)] = np.nan
+    return out
+
+
+def points_layer(lat: np.ndarray, lon: np.ndarray,
+                 columns: Mapping[str, np.ndarray] | None = None) -> gpd.GeoDataFrame:
+    """A Point layer at (lat, lon) degrees (N,) with the given attribute columns (N,)."""
+    lat = np.asarray(lat, dtype=float).reshape(-1)
+    lon = np.asarray(lon, dtype=float).reshape(-1)
+    if len(lat) != len(lon):
+        raise ValueError(f"{len(lat)} latitudes but {len(lon)} longitudes")
+    data = {}
+    for name, values in (columns or {}).items():
+        arr = np.asarray(values)
+        if arr.ndim == 0:
+            arr = np.full(len(lat), arr.item())
+        if len(arr) != len(lat):
+            raise ValueError(f"column {name!r} has {len(arr)} values for {len(lat)} features")
+        data[name] = _finite_or_nan(arr) if arr.dtype.kind == "f" else arr
+    return gpd.GeoDataFrame(data, geometry=gpd.GeoSeries(shapely.points(lon, lat), crs=CRS))
+
+
+def objects_layer(lat: np.ndarray, lon: np.ndarray, score: np.ndarray,
+                  n_views: np.ndarray, uncertainty_m: np.ndarray,
+                  class_name: str | Sequence[str] = "object",
+                  object_id: np.ndarray | None = None) -> gpd.GeoDataFrame:
+    """Map objects as Points: id, class, score, n_views, uncertainty_m (metres, NaN unknown)."""
+    n = len(np.atleast_1d(lat))
+    ids = np.arange(n) if object_id is None else object_id
+    return points_layer(lat, lon, {
+        "id": _column(ids, n, np.int64, "id"),
+        "class": _column(class_name, n, object, "class"),
+        "score": _column(score, n, float, "score"),
+        "n_views": _column(n_views, n, np.int64, "n_views"),
+        "uncertainty_m": _column(uncertainty_m, n, float, "uncertainty_m"),
+    })
+
+
+def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,
+                     object_id: np.ndarray, lat: np.ndarray, lon: np.ndarray,
+                     class_name: str | Sequence[str] = "object") -> gpd.GeoDataFrame:
+    """Detections as Points at their per-view ground position (degrees).
+
+    boxes (N, 4) xyxy pixels; object_id (N,): the map object each belongs to, -1 none.
+    """
+    n = len(np.atleast_1d(lat))
+    boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
+    if len(boxes) != n:
+        raise ValueError(f"{len(boxes)} boxes for {n} detections")
+    return points_layer(lat, lon, {
+        "image": _column(image, n, object, "image"),
+        "class": _column(class_name, n, object, "class"),
+        "xmin": boxes[:, 0], "ymin": boxes[:, 1], "xmax": boxes[:, 2], "ymax": boxes[:, 3],
+        "score": _column(score, n, float, "score"),
+        "object_id": _column(object_id, n, np.int64, "object_id"),
+    })
+
+
+def cameras_layer(lat: np.ndarray, lon: np.ndarray, heading_deg: np.ndarray,
+                  image: Sequence[str]) -> gpd.GeoDataFrame:
+    """Camera positions as Points with heading (degrees clockwise from north) and image."""
+    n = len(np.atleast_1d(lat))
+    return points_layer(lat, lon, {
+        "image": _column(image, n, object, "image"),
+        "heading": _column(heading_deg, n, float, "heading"),
+    })
+
+
+def rays_layer(cam_lat: np.ndarray, cam_lon: np.ndarray, end_lat: np.ndarray,
+               end_lon: np.ndarray, object_id: np.ndarray,
+               columns: Mapping[str, np.ndarray] | None = None) -> gpd.GeoDataFrame:
+    """LineStrings from each camera to its object (or a ray's end), degrees (N,)."""
+    coords = [np.asarray(a, dtype=float).reshape(-1) for a in (cam_lon, cam_lat, end_lon, end_lat)]
+    n = len(coords[0])
+    if any(len(c) != n for c in coords):
+        raise ValueError("ray end point arrays differ in length")
+    lines = shapely.linestrings(np.stack([np.column_stack(coords[:2]),
+                                          np.column_stack(coords[2:])], axis=1))
+    data: dict[str, np.ndarray] = {"object_id": _column(object_id, n, np.int64, "object_id")}
+    for name, values in (columns or {}).items():
+        arr = np.asarray(values).reshape(-1)
+        data[name] = _finite_or_nan(arr) if arr.dtype.kind == "f" else arr
+    return gpd.GeoDataFrame(data, geometry=gpd.GeoSeries(lines, crs=CRS))
