@@ -1,0 +1,176 @@
+"""City scale: merge the objects of overlapping scenes, then fuse each object's views.
+
+Scenes overlap, so one tree is found in several scenes, each time as a group of
+detections. Two scene objects that share a detection are one map object; then objects of
+one class closer than a radius are one too. Both merges respect cannot-link: a map object
+never holds two different detections of the same image.
+
+All positions are (east, north) metres in one metric frame for the whole map.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.spatial import cKDTree
+
+from geograph_cli.geometry import triangulate_rays
+
+
+class _CannotLinkUnion:
+    """Union-find over detections whose sets remember the images they hold."""
+
+    def __init__(self, det_image: np.ndarray) -> None:
+        n = len(det_image)
+        self.parent = np.arange(n)
+        self.images: list[set[int]] = [{int(i)} for i in det_image]
+
+    def find(self, a: int) -> int:
+        root = a
+        while self.parent[root] != root:
+            root = int(self.parent[root])
+        while self.parent[a] != root:  # path compression
+            self.parent[a], a = root, int(self.parent[a])
+        return root
+
+    def union(self, a: int, b: int) -> bool:
+        """Join the sets of a and b unless they share an image; True if joined (or same)."""
+        ra, rb = self.find(a), self.find(b)
+        if ra == rb:
+            return True
+        if self.images[ra] & self.images[rb]:
+            return False
+        if len(self.images[ra]) < len(self.images[rb]):
+            ra, rb = rb, ra
+        self.parent[rb] = ra
+        self.images[ra] |= self.images[rb]
+        self.images[rb] = set()
+        return True
+
+
+def merge_scene_objects(groups: Sequence[np.ndarray], group_score: np.ndarray,
+                        det_image: np.ndarray, det_class: np.ndarray, det_pos: np.ndarray,
+                        merge_radius_m: float = 1.5) -> np.ndarray:
+    """One map-object label per detection (-1 for detections in no group).
+
+    groups: each scene object's detection indices into the detection table (N rows);
+    group_score: (G,) used to order merges, strongest first; det_image: (N,) image index;
+    det_class: (N,) class index; det_pos: (N, 2) per-view position, metres.
+    Step 1 joins groups that share detections; step 2 joins objects of one class whose
+    mean positions lie within merge_radius_m, closest pairs first. A join that would put
+    two detections of one image together is refused.
+    """
+    n = len(det_image)
+    uf = _CannotLinkUnion(np.asarray(det_image))
+    in_group = np.zeros(n, dtype=bool)
+    for g in np.argsort(-np.asarray(group_score), kind="stable"):
+        members = np.asarray(groups[g], dtype=int)
+        if len(members) == 0:
+            continue
+        in_group[members] = True
+        anchor = int(members[0])
+        for m in members[1:]:
+            uf.union(anchor, int(m))
+    roots = np.array([uf.find(i) for i in range(n)])
+    _merge_close_objects(uf, roots, in_group, np.asarray(det_class), np.asarray(det_pos),
+                         merge_radius_m)
+    roots = np.array([uf.find(i) for i in range(n)])
+    labels = np.full(n, -1, dtype=int)
+    _, dense = np.unique(roots[in_group], return_inverse=True)
+    labels[in_group] = dense
+    return labels
+
+
+def _merge_close_objects(uf: _CannotLinkUnion, roots: np.ndarray, in_group: np.ndarray,
+                         det_class: np.ndarray, det_pos: np.ndarray, radius: float) -> None:
+    """Join same-class objects whose mean positions are within radius, closest first."""
+    obj_roots = np.unique(roots[in_group])
+    if len(obj_roots) < 2 or radius <= 0:
+        return
+    index = {r: k for k, r in enumerate(obj_roots)}
+    members = np.array([index[r] for r in roots[in_group]])
+    sums = np.zeros((len(obj_roots), 2))
+    np.add.at(sums, members, det_pos[in_group])
+    counts = np.bincount(members, minlength=len(obj_roots))
+    centres = sums / counts[:, None]
+    obj_class = np.zeros(len(obj_roots), dtype=int)
+    obj_class[members] = det_class[in_group]
+    pairs = cKDTree(centres).query_pairs(radius, output_type="ndarray")
+    if len(pairs) == 0:
+        return
+    pairs = pairs[obj_class[pairs[:, 0]] == obj_class[pairs[:, 1]]]
+    dist = np.linalg.norm(centres[pairs[:, 0]] - centres[pairs[:, 1]], axis=1)
+    for a, b in pairs[np.argsort(dist, kind="stable")]:
+        uf.union(int(obj_roots[a]), int(obj_roots[b]))
+
+
+@dataclass
+class FusedObjects:
+    """One row per map object: position (east, north) metres, uncertainty_m (1-sigma
+    radial), n_views (distinct images), score (mean detection score), class index, and
+    triangulated (whether the bearing rays took part)."""
+
+    east: np.ndarray
+    north: np.ndarray
+    uncertainty_m: np.ndarray
+    n_views: np.ndarray
+    score: np.ndarray
+    class_index: np.ndarray
+    triangulated: np.ndarray
+
+
+def view_covariance(cam: np.ndarray, pos: np.ndarray, range_sigma_frac: float,
+                    bearing_sigma_deg: float) -> np.ndarray:
+    """(N, 2, 2) covariance of per-view positions: range error along the ray, bearing
+    error across it, both growing with the range from the camera (metres)."""
+    d = pos - cam
+    rng = np.maximum(np.linalg.norm(d, axis=1), 1.0)
+    u = d / rng[:, None]
+    v = np.stack([-u[:, 1], u[:, 0]], axis=1)
+    s_along = (range_sigma_frac * rng) ** 2
+    s_across = (np.radians(bearing_sigma_deg) * rng) ** 2
+    return (s_along[:, None, None] * u[:, :, None] * u[:, None, :]
+            + s_across[:, None, None] * v[:, :, None] * v[:, None, :])
+
+
+def fuse_objects(labels: np.ndarray, det_pos: np.ndarray, det_cam: np.ndarray,
+                 det_bearing_deg: np.ndarray, det_score: np.ndarray, det_class: np.ndarray,
+                 det_image: np.ndarray, range_sigma_frac: float = 0.15,
+                 bearing_sigma_deg: float = 1.5) -> FusedObjects:
+    """Fuse each object's per-view positions with the triangulation of its bearing rays.
+
+    The per-view (refined flat-ground) positions combine by information (inverse
+    covariance) weighting; with two or more views whose rays intersect well, the
+    least-squares triangulation joins in with its own covariance. uncertainty_m is
+    sqrt(trace) of the fused covariance. labels: (N,) object per detection, -1 for none.
+    """
+    n_obj = int(labels.max()) + 1 if len(labels) and labels.max() >= 0 else 0
+    out = {k: np.zeros(n_obj) for k in ("east", "north", "uncertainty_m", "score")}
+    n_views = np.zeros(n_obj, dtype=int)
+    cls = np.zeros(n_obj, dtype=int)
+    tri = np.zeros(n_obj, dtype=bool)
+    cov_all = view_covariance(det_cam, det_pos, range_sigma_frac, bearing_sigma_deg)
+    order = np.argsort(labels, kind="stable")
+    starts = np.searchsorted(labels[order], np.arange(n_obj + 1))
+    for k in range(n_obj):
+        idx = order[starts[k]:starts[k + 1]]
+        info = np.linalg.inv(cov_all[idx]).sum(axis=0)
+        vec = np.einsum("nij,nj->i", np.linalg.inv(cov_all[idx]), det_pos[idx])
+        if len(np.unique(det_image[idx])) >= 2:
+            t = triangulate_rays(det_cam[idx], det_bearing_deg[idx], bearing_sigma_deg)
+            if t.ok:
+                t_info = np.linalg.inv(t.covariance)
+                info = info + t_info
+                vec = vec + t_info @ np.array([t.east, t.north])
+                tri[k] = True
+        cov = np.linalg.inv(info)
+        p = cov @ vec
+        out["east"][k], out["north"][k] = p
+        out["uncertainty_m"][k] = float(np.sqrt(np.trace(cov)))
+        out["score"][k] = float(np.mean(det_score[idx]))
+        n_views[k] = len(np.unique(det_image[idx]))
+        cls[k] = int(np.bincount(det_class[idx]).argmax())
+    return FusedObjects(out["east"], out["north"], out["uncertainty_m"], n_views, out["score"],
+                        cls, tri)
