@@ -1,0 +1,157 @@
+"""``geograph triangulate``: a map of objects from line-of-bearing observations alone."""
+
+from __future__ import annotations
+
+import json
+import os
+import tempfile
+from pathlib import Path
+
+import numpy as np
+import typer
+from rich.table import Table
+
+from geograph_cli.cli.console import info, stdout
+from geograph_cli.cli.validate import existing_path, output_file, positive
+from geograph_cli.engine.bearings import (
+    NO_OBJECT,
+    BearingMap,
+    BearingParams,
+    BearingTable,
+    Observations,
+    map_bearings,
+    read_bearings_csv,
+    read_points_csv,
+)
+from geograph_cli.errors import UsageError
+from geograph_cli.export import layer_paths, objects_layer, points_layer, rays_layer, write_layers
+from geograph_cli.geometry import LocalFrame
+from geograph_cli.metrics.geo import MapMetrics, map_metrics
+
+
+def _layers(table: BearingTable, result: BearingMap, frame: LocalFrame, params: BearingParams):
+    """objects, observations (at the camera) and rays (camera -> object, or to the depth /
+    the maximum range for a ray left unused)."""
+    lat, lon = frame.to_geo(result.east, result.north)
+    objects = objects_layer(lat, lon, result.score, result.n_views, result.uncertainty_m)
+    observations = points_layer(table.lat, table.lon, {
+        "line": table.line, "camera": table.camera, "bearing": table.bearing_deg,
+        "depth": table.depth, "object_id": result.assignment})
+    cam_e, cam_n = frame.to_local(table.lat, table.lon)
+    b = np.radians(table.bearing_deg)
+    reach = np.where(np.isfinite(table.depth),
+                     np.minimum(table.depth * params.depth_scale, params.max_range_m),
+                     params.max_range_m)
+    end_e, end_n = cam_e + reach * np.sin(b), cam_n + reach * np.cos(b)
+    assigned = result.assignment != NO_OBJECT
+    end_e[assigned] = result.east[result.assignment[assigned]]
+    end_n[assigned] = result.north[result.assignment[assigned]]
+    end_lat, end_lon = frame.to_geo(end_e, end_n)
+    rays = rays_layer(table.lat, table.lon, end_lat, end_lon, result.assignment,
+                      {"line": table.line, "bearing": table.bearing_deg})
+    return {"objects": objects, "observations": observations, "rays": rays}
+
+
+def metrics_table(metrics: MapMetrics) -> Table:
+    """P/R/F1 per distance threshold and the error of the matched objects."""
+    table = Table(title=f"map vs truth: {metrics.n_pred} predicted, {metrics.n_true} true "
+                        f"objects")
+    for name in ("within", "TP", "FP", "FN", "precision", "recall", "F1"):
+        table.add_column(name, justify="right")
+    for t in metrics.thresholds:
+        table.add_row(f"{t.max_dist_m:g} m", str(t.n_tp), str(t.n_fp), str(t.n_fn),
+                      f"{t.precision:.3f}", f"{t.recall:.3f}", f"{t.f1:.3f}")
+    e = metrics.error
+    table.caption = (f"error of the {e.n} objects matched within {metrics.error_max_dist_m:g} m: "
+                     f"mean {e.mean_m:.2f} m, median {e.median_m:.2f} m, p90 {e.p90_m:.2f} m")
+    return table
+
+
+def _write_json(path: Path, payload: dict) -> None:
+    """Write JSON atomically (a temporary file beside it, then os.replace)."""
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(payload, fh, indent=2, allow_nan=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def triangulate(
+    bearings: Path = typer.Argument(
+        ..., help="CSV with lat,lon,bearing[,depth][,camera] per observation (bearing in "
+                  "degrees clockwise from north)."),
+    out: Path = typer.Option(..., "--out", "-o", help="Map to write: .gpkg or .geojson."),
+    max_range: float = typer.Option(50.0, "--max-range",
+                                    help="Farthest object from a camera (metres)."),
+    bearing_sigma: float = typer.Option(1.5, "--bearing-sigma",
+                                        help="1-sigma bearing error (degrees)."),
+    min_views: int = typer.Option(2, "--min-views", help="Cameras needed for an object."),
+    depth_scale: float = typer.Option(
+        1.0, "--depth-scale", help="Metres per unit of the depth column (1 if in metres)."),
+    single_view: bool = typer.Option(
+        False, "--single-view/--no-single-view",
+        help="Also place each unused ray that has a depth as a one-view object."),
+    truth: Path | None = typer.Option(
+        None, "--truth", help="CSV of true objects (lat and lon columns, any order): print "
+                              "precision/recall/F1 at 2, 4 and 8 m."),
+    json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON."),
+    all_layers: bool = typer.Option(False, "--all-layers",
+                                    help="GeoJSON: one file per layer (<stem>.<layer>.geojson)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
+) -> None:
+    """Map objects from bearings alone: rays from different cameras crossing in one point."""
+    existing_path("BEARINGS", bearings)
+    positive("--max-range", max_range)
+    positive("--bearing-sigma", bearing_sigma)
+    positive("--depth-scale", depth_scale)
+    if min_views < 2:
+        raise UsageError(f"--min-views must be at least 2 (got {min_views})")
+    for target in layer_paths(out, ["objects", "observations", "rays"], all_layers).values():
+        output_file(target, overwrite)
+    if truth is not None:
+        existing_path("--truth", truth)
+    if json_out is not None:
+        output_file(json_out, overwrite)
+    params = BearingParams(max_range_m=max_range, bearing_sigma_deg=bearing_sigma,
+                           min_views=min_views, depth_scale=depth_scale,
+                           single_view=single_view)
+
+    table = read_bearings_csv(bearings)
+    true_objects = read_points_csv(truth) if truth is not None else None
+    frame = LocalFrame.around(table.lat, table.lon)
+    east, north = frame.to_local(table.lat, table.lon)
+    obs = Observations.from_arrays(east, north, table.bearing_deg, table.depth, table.camera)
+    result = map_bearings(obs, params)
+    written = write_layers(out, _layers(table, result, frame, params), overwrite=overwrite,
+                           all_layers=all_layers)
+
+    views = np.bincount(result.n_views, minlength=2)
+    info(f"{len(result)} object(s) from {len(obs)} observation(s) at "
+         f"{len(np.unique(obs.camera))} camera(s); "
+         f"{int(np.sum(result.assignment != NO_OBJECT))} observation(s) used; "
+         f"by views: {', '.join(f'{v}: {c}' for v, c in enumerate(views) if c)}")
+    info(f"wrote {', '.join(str(p) for p in written)}")
+    payload: dict = {"bearings": str(bearings), "n_observations": len(obs),
+                     "n_objects": len(result), "params": vars(params)}
+    if true_objects is not None:
+        lat, lon = frame.to_geo(result.east, result.north)
+        metrics = map_metrics(lat, lon, result.score, true_objects.lat, true_objects.lon,
+                              true_objects.difficult)
+        stdout.print(metrics_table(metrics))
+        payload["truth"] = str(truth)
+        payload["metrics"] = metrics.to_dict()
+    if json_out is not None:
+        _write_json(json_out, payload)
+        info(f"wrote {json_out}")
+
+
+def register(app: typer.Typer) -> None:
+    app.command(
+        "triangulate", help=triangulate.__doc__,
+        epilog="Example: geograph triangulate detections.csv --out lights.gpkg --max-range 25 "
+               "--truth truth.csv",
+    )(triangulate)
