@@ -1,1 +1,29 @@
-"""The EfficientDet-style detector: backbone, BiFPN, heads, anchors, losses, decoding."""
+"""The EfficientDet-style detector: backbone, BiFPN, heads, anchors, losses, decoding.
+
+Public API: ``DetectorConfig`` / ``detector_preset`` (config.py), ``EfficientDetNet`` and its
+``DetectorOutput``, ``DetectionLoss`` (anchor labelling + focal/box loss), ``DetectionDecoder``
+/ ``decode_detections`` -> ``Detections`` (detector.py), ``Anchors`` / ``AnchorLabeler``
+(anchors.py), ``nms`` / ``batched_nms`` (nms.py).
+"""
+
+from .anchors import BACKGROUND, IGNORED, AnchorLabeler, Anchors, AnchorTargets
+from .boxes import BoxCoder, box_iou, clip_boxes
+from .config import BackboneConfig, DetectorConfig, detector_preset
+from .detector import (
+    DetectionDecoder,
+    DetectionLoss,
+    Detections,
+    DetectorOutput,
+    EfficientDetNet,
+    LossOutput,
+    decode_detections,
+)
+from .losses import sigmoid_focal_loss
+from .nms import batched_nms, nms
+
+__all__ = [
+    "BACKGROUND", "IGNORED", "AnchorLabeler", "AnchorTargets", "Anchors", "BackboneConfig",
+    "BoxCoder", "DetectionDecoder", "DetectionLoss", "Detections", "DetectorConfig",
+    "DetectorOutput", "EfficientDetNet", "LossOutput", "batched_nms", "box_iou", "clip_boxes",
+    "decode_detections", "detector_preset", "nms", "sigmoid_focal_loss",
+]
