@@ -147,7 +147,7 @@ def _read_exif_block(raw: bytes, path: Path) -> tuple[dict, dict, dict]:
             ) from exc
     problems = [str(w.message) for w in caught if not issubclass(w.category, ResourceWarning)]
     if problems:
-        raise DataError(f"corrupt exif: {problems[0]}", path, "corrupt exif")
+        raise DataError(f"corrupt exif: {problems[0].strip()}", path, "corrupt exif")
     return ifd0, exif_ifd, gps_ifd
 
 
@@ -189,8 +189,9 @@ def read_image_metadata(path: Path) -> ImageMetadata:
     """
     try:
         with warnings.catch_warnings():
-            # Large panoramas trip Pillow's decompression-bomb warning; nothing is decoded here.
-            warnings.simplefilter("ignore", Image.DecompressionBombWarning)
+            # Opening warns for large panoramas (decompression bomb; nothing is decoded here)
+            # and for broken EXIF, which _read_exif_block judges on its own.
+            warnings.simplefilter("ignore")
             with Image.open(path) as image:
                 fmt = image.format or ""
                 width, height = image.size
