@@ -98,6 +98,15 @@ def test_opposite_pinholes_never_pair_but_panoramas_pair_with_all() -> None:
     assert members[2] == {0, 1, 2}
 
 
+def test_pinhole_with_unknown_heading_pairs_with_panoramas_only() -> None:
+    frame = LocalFrame(48.85, 2.35)
+    lat, lon = frame.to_geo(np.array([0.0, 2.0, 4.0]), np.zeros(3))
+    rows = group_poses(lat, lon, np.array([np.nan, 10.0, 0.0]), np.array([True, True, False]),
+                       radius_m=10.0, views=3)
+    members = {int(r[0]): {int(i) for i in r if i >= 0} for r in rows}
+    assert members[0] == {0, 2} and members[1] == {1, 2}
+
+
 def test_chord_test_equals_haversine_test_far_from_any_origin() -> None:
     # Two pairs 29.9 m and 30.1 m apart, 3000 km from each other: one frame-free criterion.
     lat = np.array([10.0, 10.0, 40.0, 40.0])

@@ -11,9 +11,10 @@ from its origin, and a UTM zone breaks at zone edges; the sphere has neither pro
 Scenes. A seed image takes up to ``views - 1`` nearest others within the radius. When both
 the seed and a candidate are perspective (pinhole) cameras, the candidate must face within
 ``max_heading_diff_deg`` of the seed's heading (two dashcams back to back see different
-streets); a panorama sees every direction, so it pairs with any camera. Candidates come from
-the same split as the seed only, so grouping never mixes train and test images. Scenes may
-overlap; scenes with the same set of images are kept once.
+streets); a panorama sees every direction, so it pairs with any camera. A pinhole whose
+heading is unknown (NaN) pairs with panoramas only: nothing says it faces the same way.
+Candidates come from the same split as the seed only, so grouping never mixes train and
+test images. Scenes may overlap; scenes with the same set of images are kept once.
 """
 
 from __future__ import annotations

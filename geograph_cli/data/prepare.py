@@ -128,11 +128,16 @@ def _stored_path(image: Path, out: Path) -> str:
         return str(image)
 
 
-def _place_images(records: DatasetRecords, staging: Path, out: Path, copy: bool) -> None:
-    """Copy images into staging/images/ (with --copy) and set the paths the index stores."""
+def _place_images(records: DatasetRecords, src: Path, staging: Path, out: Path,
+                  copy: bool) -> None:
+    """Copy images into staging/images/ (with --copy) and set the paths the index stores.
+
+    A reader's relative image path is taken relative to src.
+    """
     cameras = []
     for cam in records.cameras:
         image = Path(cam.image_path)
+        image = image if image.is_absolute() else src / image
         if copy:
             rel = Path("images") / f"{cam.image_id}{image.suffix.lower()}"
             (staging / rel).parent.mkdir(parents=True, exist_ok=True)
@@ -191,7 +196,7 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
-        _place_images(records, staging, out, copy)
+        _place_images(records, src, staging, out, copy)
         write_index(records, staging, classes,
                     extra_meta={"source_format": fmt, "source_path": str(src),
                                 "notes": "\n".join(records.notes)})

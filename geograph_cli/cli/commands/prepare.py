@@ -22,8 +22,9 @@ def summary_table(summary: PrepareSummary) -> Table:
     table.add_row("images", str(summary.images))
     table.add_row("annotations", str(summary.annotations))
     table.add_row("instances", str(summary.instances))
-    table.add_row("views per instance (min / median / max)",
-                  f"{summary.views_min} / {summary.views_median:g} / {summary.views_max}")
+    views = (f"{summary.views_min} / {summary.views_median:g} / {summary.views_max}"
+             if summary.instances else "-")
+    table.add_row("views per instance (min / median / max)", views)
     table.add_row("scenes", str(summary.scenes))
     table.add_row("classes", ", ".join(summary.classes) or "-")
     for reason, count in summary.skipped.items():
