@@ -45,14 +45,22 @@ def street_scene(rng: np.random.Generator, n_objects: int = 12, noise_deg: float
 @pytest.mark.parametrize("with_depth", [False, True])
 def test_recovers_object_count_and_positions(with_depth: bool) -> None:
     obs, objects, truth_of_obs = street_scene(np.random.default_rng(3), with_depth=with_depth)
-    result = map_bearings(obs, BearingParams(max_range_m=30.0, bearing_sigma_deg=1.0))
+    # Exact camera positions here, so no camera-position error in the uncertainty.
+    params = BearingParams(max_range_m=30.0, bearing_sigma_deg=1.0, camera_sigma_m=0.0)
+    result = map_bearings(obs, params)
     assert len(result) == len(objects)
     est = np.column_stack([result.east, result.north])
     dist, nearest = cKDTree(est).query(objects)
     assert sorted(nearest.tolist()) == list(range(len(objects)))  # one estimate per object
     assert np.max(dist) < 0.6
     # The reported uncertainty is of the size of the actual error.
-    assert np.all(result.uncertainty_m < 1.0) and np.all(result.uncertainty_m > 0.0)
+    unc = result.uncertainty_m[nearest]
+    assert np.all(unc < 1.0) and np.all(unc > 0.0)
+    assert np.mean(dist < 2.5 * unc) > 0.9
+    # Camera GPS error adds to the uncertainty, less so with more views.
+    noisy = map_bearings(obs, BearingParams(max_range_m=30.0, bearing_sigma_deg=1.0))
+    assert np.all(noisy.uncertainty_m > result.uncertainty_m)
+    assert np.all(noisy.uncertainty_m >= np.sqrt(2.0 / noisy.n_views) - 1e-9)
     # Every observation went to the object it came from.
     assert np.array_equal(nearest[truth_of_obs], result.assignment)
     assert np.array_equal(np.bincount(result.assignment), result.n_views)

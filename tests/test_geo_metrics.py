@@ -126,6 +126,8 @@ def test_map_metrics_thresholds_and_error_stats() -> None:
     assert metrics.at(2).precision == pytest.approx(1 / 3)
     assert metrics.at(8).recall == pytest.approx(3 / 4)
     assert metrics.at(8).f1 == pytest.approx(2 * 1 * 0.75 / 1.75)
+    assert metrics.at(8).average_precision == pytest.approx(0.75)  # 3 TPs in a row, R 3/4
+    assert metrics.at(2).average_precision == pytest.approx(0.25)  # TP first, then 2 FPs
     assert metrics.error.n == 2
     assert metrics.error.mean_m == pytest.approx(2.0, rel=0.01)  # (1 + 3) / 2 at 4 m
     assert metrics.to_dict()["thresholds"][0]["tp"] == 1

@@ -35,7 +35,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from geograph_cli.errors import DataError
-from geograph_cli.geometry import triangulate_rays
+from geograph_cli.geometry import LocalFrame, triangulate_rays
 
 NO_OBJECT = -1
 
@@ -45,7 +45,8 @@ class BearingParams:
     """Tuning of the geometry-only mapper; distances in metres, angles in degrees.
 
     depth_scale converts the observations' depth values to metres; depth consistency
-    allows |range - depth| <= depth_abs_tol_m + depth_rel_tol * depth.
+    allows |range - depth| <= depth_abs_tol_m + depth_rel_tol * depth. camera_sigma_m is the
+    per-axis error of the camera positions (GPS), added to each object's uncertainty.
     """
 
     max_range_m: float = 50.0
@@ -59,13 +60,14 @@ class BearingParams:
     depth_abs_tol_m: float = 2.0
     min_views: int = 2
     single_view: bool = False
+    camera_sigma_m: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("max_range_m", "bearing_sigma_deg", "gate_sigmas", "depth_scale"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"{name} must be positive (got {getattr(self, name)})")
         for name in ("min_range_m", "min_gate_m", "min_angle_deg", "depth_rel_tol",
-                     "depth_abs_tol_m"):
+                     "depth_abs_tol_m", "camera_sigma_m"):
             if not getattr(self, name) >= 0:
                 raise ValueError(f"{name} must not be negative (got {getattr(self, name)})")
         if self.min_range_m >= self.max_range_m:
@@ -301,12 +303,49 @@ def map_bearings(obs: Observations, params: BearingParams | None = None) -> Bear
             continue
         used[members] = True
         assignment[members] = len(objects)
-        objects.append((tri.east, tri.north, tri.uncertainty_m, tri.rms_residual_m,
-                        len(members)))
+        objects.append((tri.east, tri.north,
+                        _with_camera_error(tri.uncertainty_m, len(members), params),
+                        tri.rms_residual_m, len(members)))
 
     if params.single_view:
         objects.extend(_single_view_objects(obs, params, used, assignment, len(objects)))
     return _as_map(objects, assignment)
+
+
+@dataclass(frozen=True)
+class GeoBearingMap:
+    """A BearingMap with object positions in degrees and the local frame it was made in."""
+
+    result: BearingMap
+    lat: np.ndarray
+    lon: np.ndarray
+    frame: LocalFrame
+
+
+def map_bearings_geo(lat: np.ndarray, lon: np.ndarray, bearing_deg: np.ndarray,
+                     depth: np.ndarray | None = None, camera: np.ndarray | None = None,
+                     params: BearingParams | None = None) -> GeoBearingMap:
+    """map_bearings for camera positions in degrees (N,), in a frame around the cameras.
+
+    For the geometry-only baseline pass one row per detection: its camera's lat/lon, the
+    box azimuth and flat-ground range from ``pixel_to_local`` and the image index as camera.
+    """
+    frame = LocalFrame.around(lat, lon) if len(np.atleast_1d(lat)) else LocalFrame(0.0, 0.0)
+    east, north = frame.to_local(lat, lon)
+    result = map_bearings(Observations.from_arrays(east, north, bearing_deg, depth, camera),
+                          params)
+    obj_lat, obj_lon = frame.to_geo(result.east, result.north)
+    return GeoBearingMap(result, np.atleast_1d(obj_lat), np.atleast_1d(obj_lon), frame)
+
+
+def _with_camera_error(uncertainty_m: np.ndarray | float, n_views: int,
+                       params: BearingParams) -> np.ndarray | float:
+    """Add the camera-position error to a bearing-only uncertainty (radial RMS, metres).
+
+    A camera off by (dx, dy) shifts its ray as a whole; averaged over n cameras with
+    independent errors of per-axis sigma s that is a radial RMS of s * sqrt(2 / n).
+    """
+    return np.hypot(uncertainty_m, params.camera_sigma_m * np.sqrt(2.0 / n_views))
 
 
 def _single_view_objects(obs: Observations, params: BearingParams, used: np.ndarray,
@@ -320,7 +359,7 @@ def _single_view_objects(obs: Observations, params: BearingParams, used: np.ndar
     # Uncertainty: the depth tolerance along the ray and the bearing sigma across it.
     along_sd = params.depth_abs_tol_m + params.depth_rel_tol * ranges[lone]
     across_sd = ranges[lone] * np.radians(params.bearing_sigma_deg)
-    uncertainty = np.hypot(along_sd, across_sd)
+    uncertainty = _with_camera_error(np.hypot(along_sd, across_sd), 1, params)
     assignment[lone] = first_index + np.arange(len(lone))
     return [(float(p[0]), float(p[1]), float(s), 0.0, 1) for p, s in zip(points, uncertainty,
                                                                           strict=True)]

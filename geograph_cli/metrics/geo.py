@@ -89,7 +89,8 @@ class ErrorStats:
 
 @dataclass(frozen=True)
 class ThresholdMetrics:
-    """Precision, recall and F1 of the map at one distance threshold (metres)."""
+    """Precision, recall and F1 of the map at one distance threshold (metres), and the
+    average precision of the predictions ranked by score (nan when not computed)."""
 
     max_dist_m: float
     n_tp: int
@@ -98,11 +99,12 @@ class ThresholdMetrics:
     precision: float
     recall: float
     f1: float
+    average_precision: float = float("nan")
 
     def to_dict(self) -> dict[str, float | int]:
         return {"max_dist_m": self.max_dist_m, "tp": self.n_tp, "fp": self.n_fp,
                 "fn": self.n_fn, "precision": self.precision, "recall": self.recall,
-                "f1": self.f1}
+                "f1": self.f1, "ap": self.average_precision}
 
 
 @dataclass(frozen=True)
@@ -236,12 +238,18 @@ def paired_error(pred_lat: np.ndarray, pred_lon: np.ndarray,
     return error_stats(haversine_m(pred_lat, pred_lon, true_lat, true_lon))
 
 
-def threshold_metrics(matching: Matching) -> ThresholdMetrics:
-    """Precision = TP / (TP + FP), recall = TP / non-difficult true objects, and F1."""
+def threshold_metrics(matching: Matching, pred_score: np.ndarray | None = None
+                      ) -> ThresholdMetrics:
+    """Precision = TP / (TP + FP), recall = TP / non-difficult true objects, and F1.
+
+    With pred_score (P,) the average precision by score is filled in as well.
+    """
     tp, fp, fn = matching.n_tp, matching.n_fp, matching.n_fn
     precision, recall = _ratio(tp, tp + fp), _ratio(tp, tp + fn)
     f1 = _ratio(2 * precision * recall, precision + recall)
-    return ThresholdMetrics(matching.max_dist_m, tp, fp, fn, precision, recall, f1)
+    ap = (float("nan") if pred_score is None
+          else precision_recall_curve(matching, pred_score).average_precision)
+    return ThresholdMetrics(matching.max_dist_m, tp, fp, fn, precision, recall, f1, ap)
 
 
 def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarray,
@@ -249,13 +257,14 @@ def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarr
                 true_difficult: np.ndarray | None = None,
                 thresholds: Sequence[float] = (2.0, 4.0, 8.0),
                 max_dist: float = 4.0) -> MapMetrics:
-    """P/R/F1 of a predicted map at each threshold (metres) and the error at ``max_dist``.
+    """P/R/F1 (and AP by score) of a predicted map at each threshold (metres), and the
+    error at ``max_dist``.
 
     The error stats are over the true-positive matches made with threshold ``max_dist``.
     """
     per_threshold = tuple(
         threshold_metrics(match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon,
-                                       true_difficult, float(t)))
+                                       true_difficult, float(t)), pred_score)
         for t in thresholds)
     at_max = match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon, true_difficult,
                           float(max_dist))

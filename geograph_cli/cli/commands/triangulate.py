@@ -7,6 +7,7 @@ import os
 import tempfile
 from pathlib import Path
 
+import geopandas as gpd
 import numpy as np
 import typer
 from rich.table import Table
@@ -15,25 +16,25 @@ from geograph_cli.cli.console import info, stdout
 from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.engine.bearings import (
     NO_OBJECT,
-    BearingMap,
     BearingParams,
     BearingTable,
-    Observations,
-    map_bearings,
+    GeoBearingMap,
+    map_bearings_geo,
     read_bearings_csv,
     read_points_csv,
 )
 from geograph_cli.errors import UsageError
 from geograph_cli.export import layer_paths, objects_layer, points_layer, rays_layer, write_layers
-from geograph_cli.geometry import LocalFrame
 from geograph_cli.metrics.geo import MapMetrics, map_metrics
 
 
-def _layers(table: BearingTable, result: BearingMap, frame: LocalFrame, params: BearingParams):
+def _layers(table: BearingTable, mapped: GeoBearingMap, params: BearingParams
+            ) -> dict[str, gpd.GeoDataFrame]:
     """objects, observations (at the camera) and rays (camera -> object, or to the depth /
     the maximum range for a ray left unused)."""
-    lat, lon = frame.to_geo(result.east, result.north)
-    objects = objects_layer(lat, lon, result.score, result.n_views, result.uncertainty_m)
+    result, frame = mapped.result, mapped.frame
+    objects = objects_layer(mapped.lat, mapped.lon, result.score, result.n_views,
+                            result.uncertainty_m)
     observations = points_layer(table.lat, table.lon, {
         "line": table.line, "camera": table.camera, "bearing": table.bearing_deg,
         "depth": table.depth, "object_id": result.assignment})
@@ -56,11 +57,12 @@ def metrics_table(metrics: MapMetrics) -> Table:
     """P/R/F1 per distance threshold and the error of the matched objects."""
     table = Table(title=f"map vs truth: {metrics.n_pred} predicted, {metrics.n_true} true "
                         f"objects")
-    for name in ("within", "TP", "FP", "FN", "precision", "recall", "F1"):
+    for name in ("within", "TP", "FP", "FN", "precision", "recall", "F1", "AP"):
         table.add_column(name, justify="right")
     for t in metrics.thresholds:
         table.add_row(f"{t.max_dist_m:g} m", str(t.n_tp), str(t.n_fp), str(t.n_fn),
-                      f"{t.precision:.3f}", f"{t.recall:.3f}", f"{t.f1:.3f}")
+                      f"{t.precision:.3f}", f"{t.recall:.3f}", f"{t.f1:.3f}",
+                      f"{t.average_precision:.3f}")
     e = metrics.error
     table.caption = (f"error of the {e.n} objects matched within {metrics.error_max_dist_m:g} m: "
                      f"mean {e.mean_m:.2f} m, median {e.median_m:.2f} m, p90 {e.p90_m:.2f} m")
@@ -122,25 +124,23 @@ def triangulate(
 
     table = read_bearings_csv(bearings)
     true_objects = read_points_csv(truth) if truth is not None else None
-    frame = LocalFrame.around(table.lat, table.lon)
-    east, north = frame.to_local(table.lat, table.lon)
-    obs = Observations.from_arrays(east, north, table.bearing_deg, table.depth, table.camera)
-    result = map_bearings(obs, params)
-    written = write_layers(out, _layers(table, result, frame, params), overwrite=overwrite,
+    mapped = map_bearings_geo(table.lat, table.lon, table.bearing_deg, table.depth,
+                              table.camera, params)
+    result = mapped.result
+    written = write_layers(out, _layers(table, mapped, params), overwrite=overwrite,
                            all_layers=all_layers)
 
     views = np.bincount(result.n_views, minlength=2)
-    info(f"{len(result)} object(s) from {len(obs)} observation(s) at "
-         f"{len(np.unique(obs.camera))} camera(s); "
+    info(f"{len(result)} object(s) from {len(table.lat)} observation(s) at "
+         f"{len(np.unique(table.camera))} camera(s); "
          f"{int(np.sum(result.assignment != NO_OBJECT))} observation(s) used; "
          f"by views: {', '.join(f'{v}: {c}' for v, c in enumerate(views) if c)}")
     info(f"wrote {', '.join(str(p) for p in written)}")
-    payload: dict = {"bearings": str(bearings), "n_observations": len(obs),
+    payload: dict = {"bearings": str(bearings), "n_observations": len(table.lat),
                      "n_objects": len(result), "params": vars(params)}
     if true_objects is not None:
-        lat, lon = frame.to_geo(result.east, result.north)
-        metrics = map_metrics(lat, lon, result.score, true_objects.lat, true_objects.lon,
-                              true_objects.difficult)
+        metrics = map_metrics(mapped.lat, mapped.lon, result.score, true_objects.lat,
+                              true_objects.lon, true_objects.difficult)
         stdout.print(metrics_table(metrics))
         payload["truth"] = str(truth)
         payload["metrics"] = metrics.to_dict()
