@@ -347,7 +347,10 @@ def test_adobe_xmp_gps_when_exif_has_none(tmp_path: Path) -> None:
     assert record.heading_deg == pytest.approx(176.3)
     bad = gpano_xmp(None, extra='exif:GPSLatitude="0,4.2Q" exif:GPSLongitude="34,22.9E"')
     error = refused(write_photo(tmp_path / "adobe_bad.jpg", xmp=bad, size=(128, 64)))
-    assert error.reason == "malformed gps"
+    assert error.reason == "malformed gps" and "exif:GPSLatitude" in str(error)
+    # A broken XMP copy of the GPS is refused even beside a good EXIF GPS block.
+    both = write_photo(tmp_path / "both.jpg", gps=BASE_GPS, xmp=bad, size=(128, 64))
+    assert refused(both).reason == "malformed gps"
 
 
 def test_xmp_with_doctype_is_ignored_not_parsed(tmp_path: Path) -> None:

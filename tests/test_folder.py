@@ -46,7 +46,6 @@ def test_default_skips_bad_items_and_says_why(tmp_path: Path) -> None:
     assert records.skipped[0].path.endswith("c.png")
     assert records.skipped[0].reason.startswith("no pose")
     assert any(n.startswith("1 image: GPS position but no heading") for n in records.notes)
-    assert any("skipped 1 item(s): 1 no pose" in n for n in records.notes)
 
 
 def test_strict_raises_the_first_bad_item(tmp_path: Path) -> None:
@@ -75,7 +74,7 @@ def test_duplicate_image_ids_keep_the_first(tmp_path: Path) -> None:
     write_photo(tmp_path / "x.png", gps=TRUE_HEADING_GPS)
     records = read_folder(tmp_path)
     assert [Path(c.image_path).name for c in records.cameras] == ["x.jpg"]
-    assert "duplicate image id" in records.skipped[0].reason
+    assert records.skipped[0].reason.startswith("duplicate image id: 'x' is also x.jpg")
 
 
 # --- sidecar CSV ----------------------------------------------------------------------
@@ -141,7 +140,7 @@ def test_bad_csv_rows_name_the_file_and_line(tmp_path: Path, row: str, words: st
     records = read_folder(tmp_path)
     (skipped,) = records.skipped
     assert skipped.path == str(csv_path)
-    assert skipped.reason.startswith("line 3: ") and words in skipped.reason
+    assert skipped.reason.startswith("bad csv row: line 3: ") and words in skipped.reason
     # The image falls back to its own EXIF pose.
     assert [c.source for c in records.cameras] == ["exif"]
     with pytest.raises(DataError) as info:
@@ -170,7 +169,8 @@ def test_csv_rows_for_missing_images(tmp_path: Path) -> None:
     write_photo(tmp_path / "a.jpg", gps=TRUE_HEADING_GPS)
     (tmp_path / "poses.csv").write_text("image,lat,lon,heading\nghost.jpg,1,2,3\n")
     records = read_folder(tmp_path)
-    assert "ghost.jpg" in records.skipped[0].reason and "line 2" in records.skipped[0].reason
+    reason = records.skipped[0].reason
+    assert reason.startswith("image not found: line 2: ") and "ghost.jpg" in reason
     assert [c.image_id for c in records.cameras] == ["a"]
 
 

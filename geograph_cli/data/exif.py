@@ -35,7 +35,7 @@ from PIL import Image, UnidentifiedImageError
 from PIL.TiffImagePlugin import IFDRational
 
 from geograph_cli.data.records import CameraRecord
-from geograph_cli.data.xmp import XmpError, XmpPose, parse_xmp_pose
+from geograph_cli.data.xmp import XmpError, XmpGpsError, XmpPose, parse_xmp_pose
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import Equirectangular, Pinhole
 
@@ -485,8 +485,6 @@ def _position(meta: ImageMetadata) -> tuple[float, float, str] | None:
 
 
 def _no_pose_error(meta: ImageMetadata) -> DataError:
-    if meta.xmp_error is not None and "GPS" in str(meta.xmp_error):
-        return DataError(f"malformed gps: {meta.xmp_error}", meta.path, "malformed gps")
     where = "no EXIF block" if not (meta.ifd0 or meta.gps_ifd) else "no GPS position in EXIF"
     return DataError(
         f"no pose: {where} and no XMP GPS; give its position and heading in a sidecar CSV "
@@ -503,6 +501,8 @@ def read_image_pose_notes(path: Path) -> tuple[CameraRecord, list[PoseNote]]:
     if meta.exif_error is not None:
         raise meta.exif_error
     check_gps_types(meta.gps_ifd, path)
+    if isinstance(meta.xmp_error, XmpGpsError):
+        raise DataError(f"malformed gps: {meta.xmp_error}", path, "malformed gps")
     notes: list[PoseNote] = []
     if meta.xmp_error is not None:
         notes.append(PoseNote(f"XMP packet ignored: {meta.xmp_error}"))

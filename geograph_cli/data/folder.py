@@ -288,16 +288,15 @@ def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None) ->
     if sidecar is not None and not sidecar_path.is_file():
         raise DataError("sidecar CSV not found", sidecar_path, "bad csv")
 
-    skipped_by_reason: dict[str, int] = defaultdict(int)
-
     def skip(path: Path | str, error: DataError) -> None:
         if strict:
             raise error
         message = str(error)
         if error.path and message.startswith(f"{error.path}: "):
             message = message[len(error.path) + 2 :]
+        if not message.startswith(f"{error.reason}: "):
+            message = f"{error.reason}: {message}"  # the summary counts the part before ': '
         records.skipped.append(SkippedItem(str(path), message))
-        skipped_by_reason[error.reason] += 1
 
     rows_by_image: dict[Path, SidecarRow] = {}
     if sidecar_path is not None:
@@ -336,7 +335,7 @@ def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None) ->
             skip(
                 image,
                 DataError(
-                    f"duplicate image id {image_id!r} (also {seen_ids[image_id].name})",
+                    f"{image_id!r} is also {seen_ids[image_id].name}",
                     image,
                     "duplicate image id",
                 ),
@@ -358,7 +357,4 @@ def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None) ->
         per_image_notes.append((image, notes))
 
     records.notes.extend(summarise_notes(per_image_notes))
-    if records.skipped:
-        counts = ", ".join(f"{n} {reason}" for reason, n in sorted(skipped_by_reason.items()))
-        records.notes.append(f"skipped {len(records.skipped)} item(s): {counts}")
     return records

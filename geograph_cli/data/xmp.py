@@ -23,6 +23,10 @@ class XmpError(ValueError):
     """An XMP packet or one of its values that cannot be used (the message says which)."""
 
 
+class XmpGpsError(XmpError):
+    """An XMP exif:GPS* position or direction that is present but malformed."""
+
+
 @dataclass
 class XmpPose:
     """What an XMP packet says about the camera; None where the packet is silent.
@@ -176,17 +180,17 @@ def parse_xmp_pose(packet: bytes | str) -> XmpPose:
     has_lat, has_lon = "GPSLatitude" in exif, "GPSLongitude" in exif
     if has_lat != has_lon:
         missing = "GPSLongitude" if has_lat else "GPSLatitude"
-        raise XmpError(f"XMP has one GPS coordinate but no exif:{missing}")
+        raise XmpGpsError(f"XMP has one GPS coordinate but no exif:{missing}")
     if has_lat:
         try:
             pose.lat = parse_xmp_coordinate(exif["GPSLatitude"], "lat")
             pose.lon = parse_xmp_coordinate(exif["GPSLongitude"], "lon")
         except XmpError as exc:
-            raise XmpError(f"exif:GPSLatitude/GPSLongitude: {exc}") from exc
+            raise XmpGpsError(f"exif:GPSLatitude/GPSLongitude: {exc}") from exc
     if "GPSImgDirection" in exif:
         try:
             pose.img_direction_deg = parse_xmp_number(exif["GPSImgDirection"])
         except XmpError as exc:
-            raise XmpError(f"exif:GPSImgDirection {exc}") from exc
+            raise XmpGpsError(f"exif:GPSImgDirection {exc}") from exc
         pose.img_direction_ref = exif.get("GPSImgDirectionRef", "").strip().upper() or None
     return pose
