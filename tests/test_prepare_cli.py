@@ -78,13 +78,15 @@ def test_unknown_layout_and_bad_arguments(tmp_path: Path, cli) -> None:
     assert res.code == 2 and (tmp_path / "src" / "Annotations").is_dir()
 
 
-def test_detect_format(tmp_path: Path) -> None:
+def test_detect_format(tmp_path: Path, cli) -> None:
     assert detect_format(_voc(tmp_path / "voc", 1)) == "pasadena"
     assert detect_format(make_coco(tmp_path / "coco", coco_doc(1))) == "coco"
     folder = tmp_path / "photos"
     folder.mkdir()
     (folder / "a.jpg").write_bytes((tmp_path / "voc" / "Images" / "p0_z2.jpg").read_bytes())
     assert detect_format(folder) == "folder"
+    res = cli("prepare", folder, "--out", folder / "data")  # would re-read its own copies
+    assert res.code == 2 and "inside SRC" in res.stderr
 
 
 def test_group_adds_scenes_for_ungrouped_images(tmp_path: Path, cli) -> None:

@@ -229,14 +229,20 @@ def read_coco(src: Path, strict: bool = False) -> DatasetRecords:
         if doc is None:
             continue
         reader = _CocoFile(src, path, doc, log, taken)
-        for image in doc["images"]:
-            record = reader.camera(image) if isinstance(image, dict) else None
-            if record is not None:
-                cameras[record.image_id] = record
-        for ann in doc.get("annotations", []):
-            record = reader.annotation(ann) if isinstance(ann, dict) else None
-            if record is not None:
-                annotations.append(record)
+        for k, image in enumerate(doc["images"]):
+            if not isinstance(image, dict):
+                log.skip(f"{path}#images[{k}]", "bad image entry: not a JSON object")
+                continue
+            camera = reader.camera(image)
+            if camera is not None:
+                cameras[camera.image_id] = camera
+        for k, ann in enumerate(doc.get("annotations") or []):
+            if not isinstance(ann, dict):
+                log.skip(f"{path}#annotations[{k}]", "bad annotation entry: not a JSON object")
+                continue
+            annotation = reader.annotation(ann)
+            if annotation is not None:
+                annotations.append(annotation)
         prefix = f"{path.stem}:" if len(json_files) > 1 else ""
         scenes += reader.scenes(cameras, prefix)
     notes = [f"read {len(json_files)} annotation file(s); camera height "

@@ -186,6 +186,10 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
         raise UsageError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
     _check_paths(src, out, overwrite)
     fmt = detect_format(src) if fmt == "auto" else fmt
+    if fmt == "folder" and src in out.parents:
+        # The folder reader walks src recursively: it would read DATA's own copies next time.
+        raise UsageError(f"--out {out} lies inside SRC {src}; with --format folder choose a "
+                         "folder outside it")
     records = read_source(src, fmt, strict=strict)
     if not records.cameras:
         reasons = Counter(reason_category(s.reason) for s in records.skipped)
