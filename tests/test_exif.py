@@ -408,3 +408,15 @@ def test_exif_bytes_round_trip_through_pillow() -> None:
     with Image.open(buffer) as reread:
         gps = reread.getexif().get_ifd(0x8825)
     assert gps[0x01] == "N" and float(gps[0x02][2]) == pytest.approx(2.814)
+
+
+def test_declination_known_answer_and_extrapolation() -> None:
+    pytest.importorskip("pygeomag")
+    # NOAA / pygeomag documented value: Space Needle, Seattle, 2025.25 -> 15.0656 deg east.
+    declination, model = exif_module.magnetic_declination(47.6205, -122.3493, 2025.25)
+    assert declination == pytest.approx(15.0656296, abs=1e-6)
+    assert model == "WMM2025"
+    _, old_model = exif_module.magnetic_declination(43.0, 11.0, 2008.8)
+    assert old_model == "WMM2010 extrapolated to 2009"
+    pole, _ = exif_module.magnetic_declination(90.0, 0.0, 2024.5)
+    assert math.isfinite(pole)

@@ -336,8 +336,10 @@ def magnetic_declination(lat: float, lon: float, year: float) -> tuple[float, st
     base_year = min(max(int(year), 2010), 2029)
     model = _geomag_model(base_year)
     start, end = model.life_span
+    # The model's spherical harmonics divide by cos(latitude): keep off the exact poles.
+    glat = min(max(lat, -89.999), 89.999)
     result = model.calculate(
-        glat=lat, glon=lon, alt=0.0, time=year, allow_date_outside_lifespan=True
+        glat=glat, glon=lon, alt=0.0, time=year, allow_date_outside_lifespan=True
     )
     name = f"WMM{int(start)}"
     if not start <= year <= end:
