@@ -3,7 +3,8 @@
 Public API: ``DetectorConfig`` / ``detector_preset`` (config.py), ``EfficientDetNet`` and its
 ``DetectorOutput``, ``DetectionLoss`` (anchor labelling + focal/box loss), ``DetectionDecoder``
 / ``decode_detections`` -> ``Detections`` (detector.py), ``Anchors`` / ``AnchorLabeler``
-(anchors.py), ``nms`` / ``batched_nms`` (nms.py).
+(anchors.py), ``nms`` / ``batched_nms`` (nms.py), ``build_detector`` (with ImageNet
+weights) and ``load_pretrained_backbone`` (pretrained.py).
 """
 
 from .anchors import BACKGROUND, IGNORED, AnchorLabeler, Anchors, AnchorTargets
@@ -16,14 +17,18 @@ from .detector import (
     DetectorOutput,
     EfficientDetNet,
     LossOutput,
+    build_detector,
     decode_detections,
 )
 from .losses import sigmoid_focal_loss
 from .nms import batched_nms, nms
+from .pretrained import load_pretrained_backbone
 
 __all__ = [
     "BACKGROUND", "IGNORED", "AnchorLabeler", "AnchorTargets", "Anchors", "BackboneConfig",
     "BoxCoder", "DetectionDecoder", "DetectionLoss", "Detections", "DetectorConfig",
-    "DetectorOutput", "EfficientDetNet", "LossOutput", "batched_nms", "box_iou", "clip_boxes",
-    "decode_detections", "detector_preset", "nms", "sigmoid_focal_loss",
+    "DetectorOutput", "EfficientDetNet", "LossOutput", "batched_nms", "box_iou",
+    "build_detector", "clip_boxes",
+    "decode_detections", "detector_preset", "load_pretrained_backbone", "nms",
+    "sigmoid_focal_loss",
 ]

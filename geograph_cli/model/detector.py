@@ -8,6 +8,7 @@ the GeoGraph model can reuse the features, the anchor targets and the kept ancho
 from __future__ import annotations
 
 import logging
+from pathlib import Path
 from typing import NamedTuple
 
 import torch
@@ -21,6 +22,7 @@ from .config import INPUT_MULTIPLE, DetectorConfig
 from .heads import SharedHead, prior_logit
 from .losses import box_regression_loss, sigmoid_focal_loss
 from .nms import batched_nms
+from .pretrained import load_pretrained_backbone
 
 log = logging.getLogger(__name__)
 
@@ -226,3 +228,17 @@ def decode_detections(output: DetectorOutput, config: DetectorConfig,
 
 def count_parameters(model: nn.Module) -> int:
     return sum(p.numel() for p in model.parameters())
+
+
+def build_detector(config: DetectorConfig, weights: str | Path | None = None) -> EfficientDetNet:
+    """EfficientDetNet(config), with ImageNet backbone weights when config.pretrained.
+
+    weights: a lukemelas or timm EfficientNet file; default the packaged Lite0 weights (other
+    backbones stay randomly initialised, with a logged warning).
+    """
+    model = EfficientDetNet(config)
+    if config.pretrained:
+        load_pretrained_backbone(model.backbone, weights)
+    else:
+        log.info("detector built with a randomly initialised %s backbone", config.backbone.name)
+    return model
