@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from geograph_cli.geometry import LocalFrame, haversine_m
 from geograph_cli.metrics.geo import (
@@ -163,3 +165,29 @@ def test_bad_inputs_are_rejected() -> None:
         match_greedy([0.0], [0.0], [1.0], [0.0], [0.0], max_dist_m=0)
     with pytest.raises(ValueError, match="non-finite"):
         match_greedy([np.nan], [0.0], [1.0], [0.0], [0.0])
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(0, 12), st.integers(0, 12), st.integers(0, 2**31 - 1),
+       st.sampled_from([2.0, 4.0, 8.0]))
+def test_counts_are_consistent_for_random_maps(n_pred: int, n_true: int, seed: int,
+                                               max_dist: float) -> None:
+    rng = np.random.default_rng(seed)
+    pred = rng.uniform(0, 30, (n_pred, 2))
+    true = rng.uniform(0, 30, (n_true, 2))
+    difficult = rng.random(n_true) < 0.2
+    scores = rng.integers(0, 3, n_pred).astype(float)  # many ties
+    m = match(pred, scores, true, difficult, max_dist)
+    ignored = int(np.sum(m.pred_status == IGNORED))
+    assert m.n_tp + m.n_fp + ignored == n_pred
+    assert m.n_tp + m.n_fn == int(np.sum(~difficult))
+    taken = m.pred_true[m.pred_true >= 0]
+    assert len(set(taken.tolist())) == len(taken)  # one prediction per true object
+    assert np.all(m.distance_m[m.pred_true >= 0] <= max_dist)
+    # A prediction is a false positive only if no true object is within range of it.
+    for p in np.flatnonzero(m.pred_status == FP):
+        free = m.true_pred < 0
+        plat, plon = geo(pred[p:p + 1])
+        tlat, tlon = geo(true)
+        d = haversine_m(plat, plon, tlat, tlon)
+        assert not np.any((d <= max_dist) & (free | difficult))

@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from geograph_cli.metrics.reid import (
     edge_prf,
@@ -114,3 +116,25 @@ def test_asymmetric_scores_are_averaged_and_shapes_checked() -> None:
     one = scene_edges(np.zeros((1, 1)), [0], [0])
     assert len(one.scores) == 0 and one.n_positive == 0
     assert edge_prf([one]).f1 == 0.0
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.integers(2, 10), st.integers(0, 2**31 - 1))
+def test_oracle_scores_give_ap_one_and_relabelling_changes_nothing(n: int, seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    obj = rng.integers(-1, 3, n)
+    view = rng.integers(0, 4, n)
+    same = (obj[:, None] == obj[None, :]) & (obj[:, None] >= 0)
+    oracle = scene_edges(same.astype(float), obj, view)
+    if oracle.n_positive:
+        assert reid_map([oracle]) == pytest.approx(1.0)
+        assert edge_prf([oracle]).f1 == pytest.approx(1.0)
+    noisy = np.clip(same + rng.normal(0, 0.4, (n, n)), 0, 1)
+    base = scene_edges(noisy, obj, view)
+    perm = rng.permutation(n)
+    shuffled = scene_edges(noisy[np.ix_(perm, perm)], obj[perm], view[perm])
+    assert shuffled.n_positive == base.n_positive
+    assert int(shuffled.is_tp.sum()) == int(base.is_tp.sum())
+    if base.n_positive:
+        assert reid_map([shuffled]) == pytest.approx(reid_map([base]))
+        assert 0.0 <= reid_map([base]) <= 1.0
