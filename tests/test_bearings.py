@@ -157,3 +157,29 @@ def test_empty_and_invalid_inputs() -> None:
     # Zero or negative depth means "no depth".
     obs = Observations.from_arrays([0.0, 1.0], [0.0, 0.0], [0.0, 370.0], depth=[0.0, -1.0])
     assert np.isnan(obs.depth).all() and obs.bearing_deg[1] == pytest.approx(10.0)
+
+
+def test_a_city_block_of_thousands_of_rays() -> None:
+    # 6 parallel streets 40 m apart, a camera every 10 m, an object every 15 m on alternate
+    # sides; every camera sees every object within 35 m (about 1,700 rays).
+    rng = np.random.default_rng(11)
+    cams, objects = [], []
+    for street in range(6):
+        y = street * 40.0
+        xs = np.arange(0.0, 500.0, 10.0)
+        cams.append(np.column_stack([xs, np.full_like(xs, y)]))
+        ox = np.arange(5.0, 500.0, 15.0)
+        objects.append(np.column_stack([ox + rng.normal(0, 2, len(ox)),
+                                        y + np.where(np.arange(len(ox)) % 2 == 0, 7.0, -7.0)]))
+    cams, objects = np.vstack(cams), np.vstack(objects)
+    tree = cKDTree(objects)
+    rows = [(c, k) for c in range(len(cams)) for k in tree.query_ball_point(cams[c], 35.0)]
+    cam_of, obj_of = np.array(rows).T
+    b = bearing_to(cams[cam_of], objects[obj_of]) + rng.normal(0, 0.7, len(rows))
+    obs = Observations.from_arrays(cams[cam_of, 0], cams[cam_of, 1], b, camera=cam_of)
+    assert len(obs) > 1500
+    result = map_bearings(obs, BearingParams(max_range_m=40.0, bearing_sigma_deg=1.0))
+    est = np.column_stack([result.east, result.north])
+    recall = np.mean(cKDTree(est).query(objects)[0] < 1.0)
+    precision = np.mean(tree.query(est)[0] < 1.0)
+    assert recall > 0.97 and precision > 0.97
