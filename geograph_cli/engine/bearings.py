@@ -16,7 +16,9 @@ along the ray). The method:
    consumed, and the supports of the remaining candidates are updated lazily (they can
    only fall);
 4. refinement: each object's rays are intersected by least squares
-   (``geograph_cli.geometry.triangulate_rays``), giving a position and an uncertainty;
+   (``geograph_cli.geometry.triangulate_rays``), rays that miss the refined point by more
+   than the gate are dropped (the candidate is given up if fewer than ``min_views`` stay),
+   and the uncertainty (metres) combines the bearing fit with the camera GPS error;
 5. optionally, each ray left over that carries a depth becomes a single-view object at that
    depth (``n_views = 1``).
 
@@ -295,7 +297,7 @@ def map_bearings(obs: Observations, params: BearingParams | None = None) -> Bear
         if len(members) < params.min_views:
             continue
         if (-len(members), resid, c) != key:
-            # Supports only shrink: re-queue with the current key and look again.
+            # Keys only worsen as rays are consumed: re-queue and look at the best again.
             heapq.heappush(heap, (-len(members), resid, c))
             continue
         tri, members = _refine(members, obs, params)
