@@ -367,11 +367,12 @@ def test_partly_hidden_tree_box_covers_only_its_visible_pixels() -> None:
 
 
 @settings(max_examples=40, deadline=None)
-@given(s=st.floats(0.0, 250.0), lateral=st.floats(-20.0, 20.0),
-       heading=st.floats(0.0, 360.0), radius=st.one_of(st.just(0.0), st.floats(60.0, 200.0)),
+@given(s=st.floats(-30.0, 290.0), lateral=st.floats(-20.0, 20.0),
+       heading=st.floats(0.0, 360.0), radius=st.one_of(st.just(0.0), st.floats(104.0, 300.0)),
        turn=st.sampled_from([-1.0, 1.0]))
 def test_street_coordinates_round_trip(s: float, lateral: float, heading: float, radius: float,
                                        turn: float) -> None:
+    # streets turn by 2.5 rad at most: 260 m at a radius of 104 m
     street = Street(0, 10.0, -5.0, heading, 260.0, 0.0 if radius == 0.0 else turn / radius)
     e, n = street.offset_point(s, lateral)
     s2, lat2 = street.to_street(np.asarray(e), np.asarray(n))

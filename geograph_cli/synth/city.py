@@ -32,6 +32,7 @@ SIGN_OFFSET_M = 5.6
 STREET_MARGIN_M = 40.0  # street (and its objects) beyond the first and last camera
 CELL_M = 500.0
 CELLS_PER_ROW = 5
+MAX_TURN_RAD = 2.5
 RESERVED_NO_INSTANCE_KEY = 99  # the COCO variant's "no instance" key is never an id
 
 BGR = tuple[int, int, int]
@@ -100,9 +101,13 @@ class Street:
         ce, cn = self.start_east + math.cos(t0) / k, self.start_north - math.sin(t0) / k
         ve, vn = east - ce, north - cn
         theta = np.arctan2(k * vn, -k * ve)
-        dtheta = (theta - t0 + math.pi) % (2.0 * math.pi) - math.pi
+        # angles are taken about the street's middle, so s is right along the whole street
+        # (and half a circle beyond its middle either way)
+        t_mid = t0 + k * self.length_m / 2.0
+        dtheta = (theta - t_mid + math.pi) % (2.0 * math.pi) - math.pi
         radius = 1.0 / abs(k)
-        return dtheta / k, math.copysign(1.0, k) * (radius - np.hypot(ve, vn))
+        return (self.length_m / 2.0 + dtheta / k,
+                math.copysign(1.0, k) * (radius - np.hypot(ve, vn)))
 
 
 @dataclass(frozen=True)
@@ -347,16 +352,25 @@ def _street_groups(scenes: list[tuple[str, int]], per_street: int, scene_size: i
     return groups
 
 
-def _make_street(street_id: int, length: float, rng: np.random.Generator) -> Street:
-    """Straight (even ids) or curved (odd ids) street centred in its own cell."""
+def _make_street(street_id: int, n_streets: int, length: float, rng: np.random.Generator
+                 ) -> Street:
+    """Straight (even ids) or curved (odd ids) street centred in its own cell.
+
+    Cells are CELL_M apart, CELLS_PER_ROW to a row, the grid centred on the frame origin.
+    """
     heading0 = float(rng.uniform(0.0, 360.0))
     curvature = 0.0
     if street_id % 2 == 1:
-        curvature = float(rng.choice([-1.0, 1.0]) / rng.uniform(70.0, 140.0))
+        # a radius of 70-140 m, but the street turns by MAX_TURN_RAD at most
+        radius = max(float(rng.uniform(70.0, 140.0)), length / MAX_TURN_RAD)
+        curvature = float(rng.choice([-1.0, 1.0])) / radius
     probe = Street(street_id, 0.0, 0.0, heading0, length, curvature)
     mid_e, mid_n = probe.point(length / 2.0)
     col, row = street_id % CELLS_PER_ROW, street_id // CELLS_PER_ROW
-    cell_e, cell_n = col * CELL_M, -row * CELL_M
+    n_cols = min(n_streets, CELLS_PER_ROW)
+    n_rows = math.ceil(n_streets / CELLS_PER_ROW)
+    cell_e = (col - (n_cols - 1) / 2.0) * CELL_M
+    cell_n = ((n_rows - 1) / 2.0 - row) * CELL_M
     return Street(street_id, float(cell_e - mid_e), float(cell_n - mid_n), heading0, length,
                   curvature)
 
@@ -484,7 +498,8 @@ def build_city(config: SynthConfig) -> City:
         n_cams = sum(scenes[i][1] for i in scene_ids)
         gaps = layout_rng.uniform(8.0, 12.0, max(n_cams - 1, 0))
         cam_s = STREET_MARGIN_M + np.concatenate([[0.0], np.cumsum(gaps)])
-        street = _make_street(street_id, float(cam_s[-1] + STREET_MARGIN_M), layout_rng)
+        street = _make_street(street_id, len(groups), float(cam_s[-1] + STREET_MARGIN_M),
+                              layout_rng)
         streets.append(street)
         scene_of_cam = [i for i in scene_ids for _ in range(scenes[i][1])]
         headings = street.heading_deg(cam_s)

@@ -7,7 +7,7 @@ determines the output, byte for byte.
 from __future__ import annotations
 
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass
 from typing import Any
 
 PANORAMA = "panorama"
@@ -56,7 +56,6 @@ class SynthConfig:
     difficult_below_fraction: float = 0.7
     max_range_m: float = 70.0
     cameras_per_street: int = 24
-    extra: dict[str, Any] = field(default_factory=dict)
 
     def __post_init__(self) -> None:
         if self.kind not in KINDS:

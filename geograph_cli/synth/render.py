@@ -48,6 +48,13 @@ HAZE_BGR = np.array([200.0, 196.0, 190.0], dtype=np.float32)
 ROAD, CURB, PAVEMENT, JOINT, VERGE, WHITE, YELLOW = range(7)
 GROUND_PALETTE = np.array([(72, 72, 76), (185, 188, 190), (160, 168, 172), (120, 126, 130),
                            (70, 125, 95), (225, 225, 225), (40, 190, 225)], dtype=np.float32)
+# bands of |lateral offset| from the centre line (metres) and their ground class
+GROUND_BAND_EDGES = np.array([0.06, 0.18, ROAD_HALF_WIDTH_M - 0.35, ROAD_HALF_WIDTH_M - 0.22,
+                              ROAD_HALF_WIDTH_M, ROAD_HALF_WIDTH_M + CURB_WIDTH_M,
+                              PAVEMENT_EDGE_M], dtype=np.float32)
+GROUND_BAND_CLASS = np.array([ROAD, YELLOW, ROAD, WHITE, ROAD, CURB, PAVEMENT, VERGE],
+                             dtype=np.uint8)
+HAZE_LEVELS = 32
 
 
 @dataclass
@@ -87,50 +94,51 @@ class Renderer:
         self.camera: Equirectangular | Pinhole = (
             Equirectangular(w, h) if config.kind == PANORAMA else Pinhole(w, h, config.hfov_deg))
         self.is_panorama = config.kind == PANORAMA
+        # rows wholly below the horizon are ground; they are coloured per pose, per pixel
+        self._ground_row = h // 2
         xs, ys = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
-        right, forward, _, rng = pixel_to_local(self.camera, 0.0, xs, ys, config.camera_height_m)
-        ground = np.isfinite(rng) & (rng < GROUND_FAR_M)
-        self._ground_index = np.flatnonzero(ground.ravel())
-        self._g_right = right.ravel()[self._ground_index].astype(np.float32)
-        self._g_forward = forward.ravel()[self._ground_index].astype(np.float32)
-        self._g_haze = np.clip(rng.ravel()[self._ground_index] / 160.0, 0.0, 0.8
-                               ).astype(np.float32)[:, None]
-        self._background = self._sky(xs, ys, ground)
-        noise = np.random.default_rng([config.seed, 7]).integers(-7, 8, (h, 2 * w, 1))
-        noise = np.repeat(noise, 3, axis=2)
-        self._noise_pos = np.clip(noise, 0, None).astype(np.uint8)
-        self._noise_neg = np.clip(-noise, 0, None).astype(np.uint8)
+        gx, gy = xs[self._ground_row:], ys[self._ground_row:]
+        right, forward, _, rng = pixel_to_local(self.camera, 0.0, gx, gy, config.camera_height_m)
+        self._g_right = right.astype(np.float32)
+        self._g_forward = forward.astype(np.float32)
+        haze = np.clip(rng / 160.0, 0.0, 0.8)
+        haze[~(rng <= GROUND_FAR_M)] = 1.0  # also the horizon row of an odd height (NaN)
+        self._g_haze = np.round(haze * (HAZE_LEVELS - 1)).astype(np.uint8)
+        self._ground_lut = self._haze_lut()
+        self._background = self._sky(xs, ys)
+        noise_rng = np.random.default_rng([config.seed, 7])
+        self._noise_pos = np.repeat(noise_rng.integers(0, 8, (h, 2 * w, 1), dtype=np.uint8), 3, 2)
+        self._noise_neg = np.repeat(noise_rng.integers(0, 8, (h, 2 * w, 1), dtype=np.uint8), 3, 2)
 
-    def _sky(self, xs: np.ndarray, ys: np.ndarray, ground: np.ndarray) -> np.ndarray:
-        """Sky gradient by tilt above the horizon, haze below (where no ground is drawn)."""
+    @staticmethod
+    def _haze_lut() -> np.ndarray:
+        """(classes, HAZE_LEVELS, 3) uint8: each ground colour blended towards the haze."""
+        level = np.linspace(0.0, 1.0, HAZE_LEVELS, dtype=np.float32)[None, :, None]
+        lut = GROUND_PALETTE[:, None, :] * (1.0 - level) + HAZE_BGR * level
+        return np.round(lut).astype(np.uint8)
+
+    def _sky(self, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+        """Sky gradient by tilt above the horizon, haze just below it (ground comes later)."""
         _, tilt = self.camera.pixel_to_direction(xs, ys)
         t = np.clip(tilt / 60.0, 0.0, 1.0)[..., None] ** 0.7
         horizon = np.array([235.0, 222.0, 210.0])
         zenith = np.array([205.0, 140.0, 85.0])
         sky = horizon * (1.0 - t) + zenith * t
         sky[tilt < 0] = HAZE_BGR
-        sky[ground] = 0.0
         return sky.astype(np.uint8)
 
     # -- background ---------------------------------------------------------------------
 
     def _ground(self, pose: CameraPose, street: Street) -> np.ndarray:
-        """BGR (N, 3) uint8 for every ground pixel: road, markings, curb, pavement, verge."""
+        """BGR (rows, W, 3) uint8 of the ground rows: road, markings, curb, pavement, verge."""
         h = math.radians(pose.heading_deg)
         sin_h, cos_h = math.sin(h), math.cos(h)
         east = pose.east + self._g_forward * sin_h + self._g_right * cos_h
         north = pose.north + self._g_forward * cos_h - self._g_right * sin_h
         s, lateral = street.to_street(east, north)
-        a = np.abs(lateral)
-        cls = np.full(a.shape, VERGE, dtype=np.uint8)
-        cls[a < PAVEMENT_EDGE_M] = PAVEMENT
-        cls[(a < PAVEMENT_EDGE_M) & (np.mod(s, 1.5) < 0.06)] = JOINT
-        cls[a < ROAD_HALF_WIDTH_M + CURB_WIDTH_M] = CURB
-        cls[a < ROAD_HALF_WIDTH_M] = ROAD
-        cls[(a > ROAD_HALF_WIDTH_M - 0.35) & (a < ROAD_HALF_WIDTH_M - 0.22)] = WHITE
-        cls[np.abs(a - 0.12) < 0.06] = YELLOW
-        colour = GROUND_PALETTE[cls] * (1.0 - self._g_haze) + HAZE_BGR * self._g_haze
-        return colour.astype(np.uint8)
+        cls = GROUND_BAND_CLASS[np.digitize(np.abs(lateral), GROUND_BAND_EDGES)]
+        cls[(cls == PAVEMENT) & (np.mod(s, 1.5) < 0.06)] = JOINT
+        return self._ground_lut[cls, self._g_haze]
 
     # -- projection and drawing ---------------------------------------------------------
 
@@ -279,7 +287,7 @@ class Renderer:
         cfg = self.config
         w, h = cfg.width, cfg.height
         image = self._background.copy()
-        image.reshape(-1, 3)[self._ground_index] = self._ground(pose, street)
+        image[self._ground_row:] = self._ground(pose, street)
         self._draw_facades(image, pose, facades)
         projected = self._project(pose, objects)
         ids = np.zeros((h, w), dtype=np.int32)
