@@ -1,0 +1,231 @@
+"""``geograph train``: the detector alone, or detector + GNN + geo net end to end."""
+
+from __future__ import annotations
+
+import json
+import logging
+from dataclasses import replace
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import typer
+
+from geograph_cli.cli.console import info, stdout, warn
+from geograph_cli.cli.validate import existing_path, output_dir, positive
+from geograph_cli.errors import DataError, UsageError
+
+if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.samples import SceneDataset
+    from geograph_cli.engine.train import TrainConfig
+    from geograph_cli.model.config import DetectorConfig
+
+PRESET_NAMES = "cpu, d0 ... d7"
+STAGES = ("all", "detector")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'1024x512' (width x height) -> (height, width); UsageError if malformed."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--image-size must look like 1024x512 (width x height), got {text!r}"
+                         ) from None
+    if w % 128 or h % 128 or w <= 0 or h <= 0:
+        raise UsageError(f"--image-size {text}: width and height must be positive multiples "
+                         "of 128")
+    return h, w
+
+
+def detector_config(preset: str, classes: list[str], image_size: str | None,
+                    backbone: str | None, fpn_channels: int | None, fpn_cells: int | None,
+                    head_repeats: int | None, pretrained: bool) -> DetectorConfig:
+    """The detector config from a preset and the options that override it."""
+    from geograph_cli.model.config import PRESETS, BackboneConfig, detector_preset
+
+    if preset not in PRESETS:
+        raise UsageError(f"--preset must be one of {', '.join(PRESETS)} (got {preset!r})")
+    size = parse_size(image_size) if image_size else None
+    cfg = detector_preset(preset, num_classes=len(classes), image_size=size)
+    changes: dict[str, object] = {"pretrained": pretrained}
+    if backbone:
+        try:
+            changes["backbone"] = BackboneConfig.from_name(backbone)
+        except ValueError as exc:
+            raise UsageError(f"--backbone: {exc}") from None
+    for name, value in (("fpn_channels", fpn_channels), ("fpn_cells", fpn_cells),
+                        ("head_repeats", head_repeats)):
+        if value is not None:
+            positive(f"--{name.replace('_', '-')}", value)
+            changes[name] = value
+    return replace(cfg, **changes)
+
+
+def train(
+    data: Path = typer.Option(..., "--data", help="Prepared folder (geograph prepare)."),
+    out: Path = typer.Option(..., "--out", help="Run folder for checkpoints and logs."),
+    stage: str = typer.Option("all", "--stage", help="'all' (end to end) or 'detector'."),
+    preset: str = typer.Option("cpu", "--preset", help=f"Detector preset: {PRESET_NAMES}."),
+    image_size: str = typer.Option(None, "--image-size",
+                                   help="Model input WIDTHxHEIGHT, multiples of 128 "
+                                        "(default: the preset's, 1024x512 for cpu)."),
+    epochs: int = typer.Option(10, "--epochs", help="Passes over the training scenes."),
+    max_steps: int = typer.Option(None, "--max-steps", help="Stop after this many steps."),
+    minutes: float = typer.Option(None, "--minutes", help="Stop after this much wall time."),
+    scenes_per_batch: int = typer.Option(2, "--scenes-per-batch", help="Scenes per step."),
+    lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate."),
+    seed: int = typer.Option(0, "--seed", help="Same seed, same result (on CPU)."),
+    workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
+    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    max_views: int = typer.Option(None, "--views", help="Use at most K views of each scene."),
+    metadata: str = typer.Option("relative", "--metadata",
+                                 help="Camera metadata in the graph: relative, paper or none."),
+    cluster: str = typer.Option("cannot_link", "--cluster",
+                                help="Inference clustering: cannot_link or cc."),
+    gnn_hidden: int = typer.Option(128, "--gnn-hidden", help="GNN width."),
+    backbone: str = typer.Option(None, "--backbone", help="Override the preset's backbone."),
+    fpn_channels: int = typer.Option(None, "--fpn-channels", help="Override BiFPN width."),
+    fpn_cells: int = typer.Option(None, "--fpn-cells", help="Override BiFPN cells."),
+    head_repeats: int = typer.Option(None, "--head-repeats", help="Override head depth."),
+    pretrained: bool = typer.Option(True, "--pretrained/--no-pretrained",
+                                    help="Start the backbone from ImageNet weights."),
+    weights: Path = typer.Option(None, "--weights",
+                                 help="Backbone weights file (lukemelas or timm naming)."),
+    init_detector: Path = typer.Option(None, "--init-detector",
+                                       help="Start from a detector-stage run (folder or .pt)."),
+    no_augment: bool = typer.Option(False, "--no-augment", help="Turn augmentation off."),
+    resume: bool = typer.Option(False, "--resume",
+                                help="Continue the run in --out with its own settings "
+                                     "(--epochs, --max-steps, --minutes, --workers may change)."),
+    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out."),
+) -> None:
+    """Train on a prepared dataset's train split, validating on val after every epoch."""
+    from geograph_cli.cli.progress import loss_bar
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.checkpoint import LAST_NAME, load_checkpoint, resolve_checkpoint
+    from geograph_cli.engine.samples import AugmentConfig
+    from geograph_cli.engine.tasks import DetectorTask, GeoGraphTask, build_task
+    from geograph_cli.engine.train import (
+        DistributedContext,
+        TrainConfig,
+        Trainer,
+        close_distributed,
+        init_distributed,
+        pick_device,
+        seed_everything,
+    )
+    from geograph_cli.model.geograph import GeoGraphConfig
+
+    existing_path("--data", data)
+    if stage not in STAGES:
+        raise UsageError(f"--stage must be one of {', '.join(STAGES)} (got {stage!r})")
+    for name, value in (("--epochs", epochs), ("--scenes-per-batch", scenes_per_batch),
+                        ("--lr", lr), ("--gnn-hidden", gnn_hidden)):
+        positive(name, value)
+    if workers < 0:
+        raise UsageError(f"--workers must not be negative (got {workers})")
+    for name, value in (("--max-steps", max_steps), ("--minutes", minutes),
+                        ("--views", max_views)):
+        if value is not None:
+            positive(name, value)
+    if resume and init_detector:
+        raise UsageError("--resume and --init-detector cannot be combined")
+    if resume and not (out / LAST_NAME).is_file():
+        raise UsageError(f"--resume: {out / LAST_NAME} does not exist")
+    ctx = DistributedContext.from_env()
+    if not resume and ctx.is_main:
+        output_dir(out, overwrite)
+    dataset = PreparedDataset.open(data)
+    classes = list(dataset.classes)
+    if not classes:
+        raise DataError("the dataset has no annotated classes to train on", path=data)
+    det_cfg = detector_config(preset, classes, image_size, backbone, fpn_channels, fpn_cells,
+                              head_repeats, pretrained)
+    try:
+        model_cfg = GeoGraphConfig(detector=det_cfg, metadata=metadata, cluster=cluster,
+                                   gnn_hidden=gnn_hidden)
+    except ValueError as exc:
+        raise UsageError(str(exc)) from None
+    cfg = TrainConfig(stage=stage, epochs=epochs, max_steps=max_steps,
+                      time_budget_s=None if minutes is None else minutes * 60.0,
+                      scenes_per_batch=scenes_per_batch, lr=lr, seed=seed, workers=workers,
+                      max_views=max_views,
+                      augment=AugmentConfig.off() if no_augment else AugmentConfig())
+    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    seed_everything(seed)
+    init_distributed(ctx)
+    try:
+        dev = pick_device(device, ctx)
+        wfile = None if weights is None else str(weights)
+        task: DetectorTask | GeoGraphTask
+        if resume:
+            # The run's own configs rebuild its model; only the budgets may change.
+            ckpt = load_checkpoint(out / LAST_NAME)
+            saved = TrainConfig.from_dict(ckpt.train_config)
+            cfg = replace(saved, epochs=epochs, max_steps=max_steps,
+                          time_budget_s=cfg.time_budget_s, workers=workers)
+            task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes,
+                              load_weights=False, seed=saved.seed)
+            det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
+        elif stage == "detector":
+            task = DetectorTask(det_cfg, classes, wfile)
+        else:
+            task = GeoGraphTask(model_cfg, classes, wfile, seed=seed)
+            if init_detector is not None:
+                source = resolve_checkpoint(init_detector)
+                task.init_detector(load_checkpoint(source), str(source))
+                info(f"detector initialised from {source}")
+        train_set, val_set = _datasets(dataset, cfg, det_cfg.image_size)
+        trainer = Trainer(task, cfg, train_set, val_set, out, dev, ctx,
+                          progress=loss_bar if ctx.is_main else None,
+                          extra={"classes": classes})
+        if resume:
+            trainer.resume_from(out / LAST_NAME)
+            info(f"resuming from epoch {trainer.epoch}, step {trainer.step}")
+        if ctx.is_main:
+            (out / "config.json").write_text(json.dumps(
+                {"model_kind": task.model_kind, "model": task.model_config(),
+                 "train": cfg.to_dict(), "classes": classes, "data": str(data)}, indent=2))
+        info(f"training stage '{stage}' on {len(train_set)} scenes "
+             f"({len(val_set)} for validation) on {dev}")
+        result = trainer.fit()
+    finally:
+        close_distributed()
+    if ctx.is_main:
+        stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
+                                      "seconds": round(result.seconds, 1),
+                                      "last": result.metrics, "best": result.best,
+                                      "run": str(out)}))
+    if result.interrupted:
+        warn(f"interrupted: saved {out / LAST_NAME}; continue with --resume")
+        raise typer.Exit(130)
+
+
+def _datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int]
+              ) -> tuple[SceneDataset, SceneDataset]:
+    """Train (augmented) and validation scene datasets; DataError without train scenes."""
+    from geograph_cli.engine.samples import AugmentConfig, SceneDataset
+
+    train_scenes = dataset.scenes_in(cfg.train_split)
+    if not train_scenes:
+        raise DataError(f"no scenes in split '{cfg.train_split}' "
+                        "(run geograph group to make scenes)", path=dataset.root)
+    val_scenes = dataset.scenes_in(cfg.val_split)
+    if not val_scenes:
+        warn(f"no scenes in split '{cfg.val_split}': no validation, the last epoch is kept "
+             "as best")
+
+    def make(scenes: list, augment: AugmentConfig) -> SceneDataset:
+        return SceneDataset(scenes, dataset.cameras, dataset.annotations, dataset.image_path,
+                            dataset.classes, input_hw, augment, cfg.seed, cfg.max_views)
+
+    return make(train_scenes, cfg.augment), make(val_scenes, AugmentConfig.off())
+
+
+def register(app: typer.Typer) -> None:
+    app.command(
+        "train", help=train.__doc__,
+        epilog="Example: geograph train --data data/ --out runs/r1 --epochs 20  "
+               "(detector only: --stage detector; 2 processes: torchrun --nproc-per-node 2 "
+               "-m geograph_cli train ...)",
+    )(train)

@@ -1,0 +1,185 @@
+"""The two training stages: the detector alone, and GeoGraph end to end.
+
+Each is a TrainTask for engine.train.Trainer: it owns its model, a loss module whose
+forward(batch) returns named losses (the module DistributedDataParallel wraps), and its
+validation on a split.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Iterator
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from geograph_cli.engine.batch import SceneBatch
+from geograph_cli.engine.checkpoint import Checkpoint
+from geograph_cli.engine.evaluate import SceneEvaluator
+from geograph_cli.errors import RunError
+from geograph_cli.model.config import DetectorConfig
+from geograph_cli.model.detector import DetectionDecoder, DetectionLoss, EfficientDetNet
+from geograph_cli.model.geograph import (
+    GeoGraphConfig,
+    GeoGraphModel,
+    geograph_losses,
+    infer_scenes,
+    scene_views,
+)
+from geograph_cli.model.pretrained import load_pretrained_backbone
+
+log = logging.getLogger(__name__)
+
+DETECTOR_KIND = "detector"
+GEOGRAPH_KIND = "geograph"
+
+
+def load_backbone_weights(detector: EfficientDetNet, config: DetectorConfig,
+                          weights: str | None) -> None:
+    """ImageNet weights for the backbone when the config asks for them (logged)."""
+    if config.pretrained:
+        load_pretrained_backbone(detector.backbone, weights)
+    else:
+        log.info("randomly initialised %s backbone", config.backbone.name)
+
+
+class _DetectorLossModule(nn.Module):
+    def __init__(self, detector: EfficientDetNet, config: DetectorConfig) -> None:
+        super().__init__()
+        self.detector = detector
+        self.loss = DetectionLoss(config)
+
+    def forward(self, batch: SceneBatch) -> dict[str, torch.Tensor]:
+        out = self.loss(self.detector(batch.images), batch.boxes, batch.labels,
+                        ignore=batch.difficult)
+        return {"det_cls": out.cls_loss, "det_box": out.box_loss, "total": out.total}
+
+
+class DetectorTask:
+    """Stage 'detector': EfficientDet alone, validated by detection mAP@0.5."""
+
+    model_kind = DETECTOR_KIND
+    best_metric = "det_map"
+
+    def __init__(self, config: DetectorConfig, classes: list[str], weights: str | None = None,
+                 load_weights: bool = True) -> None:
+        self.config = config
+        self.classes = classes
+        self._model = EfficientDetNet(config)
+        if load_weights:
+            load_backbone_weights(self._model, config, weights)
+        self._loss = _DetectorLossModule(self._model, config)
+
+    @property
+    def model(self) -> nn.Module:
+        return self._model
+
+    def model_config(self) -> dict[str, Any]:
+        return self.config.to_dict()
+
+    def loss_module(self) -> nn.Module:
+        return self._loss
+
+    def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
+        decoder = DetectionDecoder(self.config)
+        evaluator = SceneEvaluator(self.config.num_classes, self.classes)
+        for batch in batches:
+            batch = batch.to(device)
+            detections = decoder(self._model(batch.images))
+            add_detections(evaluator, batch, detections)
+        return evaluator.summary()
+
+
+class _GeoGraphLossModule(nn.Module):
+    def __init__(self, model: GeoGraphModel, seed: int) -> None:
+        super().__init__()
+        self.model = model
+        self.generator = torch.Generator().manual_seed(seed)
+
+    def forward(self, batch: SceneBatch) -> dict[str, torch.Tensor]:
+        return geograph_losses(self.model, batch, self.generator)
+
+
+class GeoGraphTask:
+    """Stage 'all': detector + GNN + geo net end to end.
+
+    Validated by detection mAP, re-ID mAP and geo error; the best checkpoint maximises
+    the mean of detection and re-ID mAP.
+    """
+
+    model_kind = GEOGRAPH_KIND
+    best_metric = "det_reid_mean"
+
+    def __init__(self, config: GeoGraphConfig, classes: list[str], weights: str | None = None,
+                 load_weights: bool = True, seed: int = 0) -> None:
+        self.config = config
+        self.classes = classes
+        self._model = GeoGraphModel(config)
+        if load_weights:
+            load_backbone_weights(self._model.detector, config.detector, weights)
+        self._loss = _GeoGraphLossModule(self._model, seed)
+
+    @property
+    def model(self) -> nn.Module:
+        return self._model
+
+    def model_config(self) -> dict[str, Any]:
+        return self.config.to_dict()
+
+    def loss_module(self) -> nn.Module:
+        return self._loss
+
+    def init_detector(self, ckpt: Checkpoint, source: str) -> None:
+        """Start from a detector-only run's weights (same detector config required)."""
+        if ckpt.model_kind != DETECTOR_KIND:
+            raise RunError(f"{source}: --init-detector needs a detector-stage run, "
+                           f"this one is {ckpt.model_kind!r}")
+        if DetectorConfig.from_dict(ckpt.model_config) != self.config.detector:
+            raise RunError(f"{source}: its detector config differs from this run's "
+                           "(preset, image size or classes)")
+        self._model.detector.load_state_dict(ckpt.model_state)
+
+    def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
+        evaluator = SceneEvaluator(self.config.detector.num_classes, self.classes,
+                                   self.config.edge_threshold)
+        decoder = DetectionDecoder(self.config.detector)
+        for batch in batches:
+            batch = batch.to(device)
+            # Detection mAP over the whole score range, as the paper reports it; re-ID
+            # and geo error at the inference settings a map is made with.
+            add_detections(evaluator, batch, decoder(self._model.detector(batch.images)))
+            results = infer_scenes(self._model, batch)
+            for views, r in zip(scene_views(batch), results, strict=True):
+                evaluator.add_association(batch, r.scene, views, r.view, r.boxes, r.scores,
+                                          r.edge_scores, r.object_id, r.object_lat,
+                                          r.object_lon)
+        metrics = evaluator.summary()
+        metrics["det_reid_mean"] = (metrics["det_map"] + metrics.get("reid_map", 0.0)) / 2.0
+        return metrics
+
+
+def add_detections(evaluator: SceneEvaluator, batch: SceneBatch, detections: list[Any]
+                   ) -> None:
+    """Every view's decoded detections into the evaluator's detection mAP."""
+    views = list(range(batch.num_views))
+    view_of_det = np.concatenate([np.full(len(d.scores), v) for v, d in enumerate(detections)])
+    evaluator.add_detections(
+        batch, views, view_of_det,
+        torch.cat([d.boxes for d in detections]).cpu().numpy().reshape(-1, 4),
+        torch.cat([d.scores for d in detections]).cpu().numpy(),
+        torch.cat([d.labels for d in detections]).cpu().numpy())
+
+
+def build_task(kind: str, model_config: dict[str, Any], classes: list[str],
+               weights: str | None = None, load_weights: bool = True, seed: int = 0
+               ) -> DetectorTask | GeoGraphTask:
+    """A task from a checkpoint's model kind and config dict."""
+    if kind == DETECTOR_KIND:
+        return DetectorTask(DetectorConfig.from_dict(model_config), classes, weights,
+                            load_weights)
+    if kind == GEOGRAPH_KIND:
+        return GeoGraphTask(GeoGraphConfig.from_dict(model_config), classes, weights,
+                            load_weights, seed)
+    raise RunError(f"unknown model kind {kind!r} in checkpoint")
