@@ -168,11 +168,11 @@ class Renderer:
         return np.round(q).astype(np.int32)
 
     def _fill(self, canvas: np.ndarray, pts: np.ndarray, value: tuple[int, ...] | int,
-              antialias: bool, offset: tuple[int, int] = (0, 0)) -> None:
+              antialias: bool) -> None:
+        """Fill polygon pts (K, 2) pixels, on both sides of a panorama's seam if it crosses."""
         line = cv2.LINE_AA if antialias else cv2.LINE_8
         for shift in self._shifts(pts):
-            cv2.fillPoly(canvas, [self._fixed(pts, shift)], value, line, FIXED_POINT_BITS,
-                         offset)
+            cv2.fillPoly(canvas, [self._fixed(pts, shift)], value, line, FIXED_POINT_BITS)
 
     def _draw_facades(self, image: np.ndarray, pose: CameraPose, facades: Facades) -> None:
         cfg = self.config

@@ -103,7 +103,8 @@ def synth(
                          distractor_fraction=distractors, val_fraction=val_fraction,
                          test_fraction=test_fraction, origin=lat_lon, jpeg_quality=quality)
     columns = (TextColumn("synth"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=stderr, transient=True) as bar:
+    with Progress(*columns, console=stderr, transient=True,
+                  disable=not stderr.is_terminal) as bar:
         task = bar.add_task("images", total=cameras)
         summary = generate_city(config, out, lambda done, _total: bar.update(task, completed=done),
                                 overwrite=overwrite)
