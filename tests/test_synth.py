@@ -22,6 +22,7 @@ from geograph_cli.synth.city import (
     CameraPose,
     Facades,
     Street,
+    sign_parts,
     split_scenes,
     tree_parts,
 )
@@ -413,3 +414,45 @@ def test_split_scenes_are_contiguous_blocks_with_a_short_last_scene() -> None:
     order = [s for s, _ in scenes]
     assert order == sorted(order, key=["train", "val", "test"].index)
     assert order.count("test") == 2 and order.count("val") == 1
+
+
+def test_heading_convention_ahead_is_the_middle_column_east_three_quarters() -> None:
+    renderer, street, pose, facades = _lone_street_renderer()  # heading 0: north
+    ahead = _tree(0, pose.east, pose.north + 12.0, "cypress")
+    east = _tree(1, pose.east + 12.0, pose.north, "cypress")
+    view = renderer.render(pose, street, [ahead, east], facades)
+    centre = {a.obj.object_id: (a.box[0] + a.box[2]) / 2 for a in view.annotations}
+    assert centre[0] == pytest.approx(W / 2, abs=1.0)
+    assert centre[1] == pytest.approx(3 * W / 4, abs=1.0)
+
+
+def test_dashcam_sign_ahead_sits_on_the_centre_column_with_its_foot_on_the_ground() -> None:
+    renderer, street, pose, facades = _lone_street_renderer("dashcam")
+    parts, height = sign_parts("stop", 0.8, 2.2)
+    sign = Obj(0, "sign", pose.east, pose.north + 15.0, 0, "stop", height, parts, instance_id=1)
+    (ann,) = renderer.render(pose, street, [sign], facades).annotations
+    gx, gy = local_to_pixel(renderer.camera, 0.0, 0.0, 15.0)
+    assert (ann.box[0] + ann.box[2]) / 2 == pytest.approx(float(gx), abs=1.0)
+    assert ann.box[3] == pytest.approx(float(gy), abs=1.0)
+    assert float(gx) == pytest.approx(160.0)
+
+
+def test_a_failed_run_leaves_the_output_as_it_was(tmp_path: Path,
+                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    out = tmp_path / "world"
+    out.mkdir()
+    (out / "old.txt").write_text("old")
+    calls = {"n": 0}
+    real_render = Renderer.render
+
+    def failing_render(self, *args, **kwargs):
+        calls["n"] += 1
+        if calls["n"] == 3:
+            raise KeyboardInterrupt
+        return real_render(self, *args, **kwargs)
+
+    monkeypatch.setattr(Renderer, "render", failing_render)
+    with pytest.raises(KeyboardInterrupt):
+        generate_city(SynthConfig(cameras=5, width=64, height=32), out, overwrite=True)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["world"]
+    assert [p.name for p in out.iterdir()] == ["old.txt"]
