@@ -119,16 +119,15 @@ class SceneEvaluator:
         out["det_map"] = float(det.map)
         for name, ap in zip(self.class_names, det.ap_per_class, strict=False):
             out[f"det_ap_{name}"] = float(ap)
-        if self.edges:
-            reid = reid_metrics(self.edges, self.edge_threshold)
-            out["reid_map"] = float(reid.map_pooled)
-            out["edge_precision"] = float(reid.edges.precision)
-            out["edge_recall"] = float(reid.edges.recall)
-            out["edge_f1"] = float(reid.edges.f1)
-        if self.geo_errors_m:
-            errs = np.asarray(self.geo_errors_m)
-            out["geo_mae_m"] = float(errs.mean())
-            out["geo_median_m"] = float(np.median(errs))
-            out["geo_p90_m"] = float(np.percentile(errs, 90))
-            out["geo_matched"] = float(len(errs))
+        reid = reid_metrics(self.edges, self.edge_threshold) if self.edges else None
+        # NaN, not absent, when no scene had a detection: the run is scored, badly.
+        out["reid_map"] = float(reid.map_pooled) if reid else float("nan")
+        out["edge_precision"] = float(reid.edges.precision) if reid else float("nan")
+        out["edge_recall"] = float(reid.edges.recall) if reid else float("nan")
+        out["edge_f1"] = float(reid.edges.f1) if reid else float("nan")
+        errs = np.asarray(self.geo_errors_m, dtype=float)
+        out["geo_mae_m"] = float(errs.mean()) if len(errs) else float("nan")
+        out["geo_median_m"] = float(np.median(errs)) if len(errs) else float("nan")
+        out["geo_p90_m"] = float(np.percentile(errs, 90)) if len(errs) else float("nan")
+        out["geo_matched"] = float(len(errs))
         return out

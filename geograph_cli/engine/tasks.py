@@ -156,7 +156,7 @@ class GeoGraphTask:
                                           r.edge_scores, r.object_id, r.object_lat,
                                           r.object_lon)
         metrics = evaluator.summary()
-        metrics["det_reid_mean"] = (metrics["det_map"] + metrics.get("reid_map", 0.0)) / 2.0
+        metrics["det_reid_mean"] = float(np.nansum([metrics["det_map"], metrics["reid_map"]])) / 2
         return metrics
 
 
