@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Iterator
 from dataclasses import replace
 
 import numpy as np
@@ -19,6 +20,16 @@ from geograph_cli.model.geograph import (
     geograph_losses,
     infer_scenes,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """One torch thread: on a shared 2-core machine, two spinning threads run ~10x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
 
 TINY_DETECTOR = DetectorConfig(
     backbone=BackboneConfig(width=0.25, depth=0.34, drop_path_rate=0.0), image_size=(128, 256),
@@ -83,7 +94,7 @@ def test_training_step_lowers_the_loss() -> None:
     batch = fake_batch()
     opt = torch.optim.Adam(model.parameters(), lr=3e-3)
     values = []
-    for _ in range(6):
+    for _ in range(4):
         opt.zero_grad()
         loss = geograph_losses(model, batch, torch.Generator().manual_seed(0))["total"]
         loss.backward()

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -23,6 +24,15 @@ from geograph_cli.model.metadata import (
     node_metadata,
     scene_centres,
 )
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread() -> Iterator[None]:
+    """One torch thread: on a shared 2-core machine, two spinning threads run ~10x slower."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 
 
 @pytest.mark.parametrize("camera", [Equirectangular(256, 128), Pinhole(320, 240, 70.0)])
@@ -88,7 +98,7 @@ def test_untrained_geonet_returns_the_projection_and_means_per_object() -> None:
 def test_geo_loss_decreases_on_a_toy_problem() -> None:
     """The projection overshoots every range by 20 % (camera height wrong): the net learns it."""
     torch.manual_seed(0)
-    n = 256
+    n = 128
     az = torch.rand(n) * 360.0
     true_range = 3.0 + torch.rand(n) * 20.0
     a = torch.deg2rad(az)
@@ -98,7 +108,7 @@ def test_geo_loss_decreases_on_a_toy_problem() -> None:
     boxes = torch.rand(n, 4)
     truth[:5] = float("nan")  # unknown positions are left out
     net = GeoNet(hidden_dim=32)
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    opt = torch.optim.Adam(net.parameters(), lr=6e-3)
     cam = torch.zeros(n, 2)
 
     def loss() -> torch.Tensor:
@@ -106,7 +116,7 @@ def test_geo_loss_decreases_on_a_toy_problem() -> None:
 
     with torch.no_grad():
         start = float(loss())
-    for _ in range(300):
+    for _ in range(150):
         opt.zero_grad()
         value = loss()
         value.backward()

@@ -68,7 +68,9 @@ Ground = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
 class GeoGraphConfig:
     """Everything that defines a GeoGraph model and its losses.
 
-    gnn_*: GNN width, depth, dropout and neighbour aggregation ('sum' | 'mean');
+    gnn_*: GNN width, depth, dropout and neighbour aggregation: 'mean' (default) or the
+    paper's 'sum', whose activations grow with the node count on a complete graph (about
+    N^(layers-1) at init: ~3e4 at 256 nodes), which saturates the edge logits;
     edge_head: 'bilinear' (default) or 'paper' (additive, see gnn.EdgeClassifier);
     metadata: node encoding 'relative' (default) | 'paper' | 'none'; metric_scale_m divides
     metric node inputs; min_depression_deg clamps the flat-ground projection at the horizon;
@@ -82,7 +84,7 @@ class GeoGraphConfig:
     gnn_hidden: int = 128
     gnn_layers: int = 3
     gnn_dropout: float = 0.2
-    gnn_aggregation: str = "sum"
+    gnn_aggregation: str = "mean"
     edge_head: str = "bilinear"
     metadata: str = "relative"
     metric_scale_m: float = 20.0
