@@ -125,6 +125,27 @@ def close_distributed() -> None:
         dist.destroy_process_group()
 
 
+def parameter_fingerprint(model: nn.Module) -> torch.Tensor:
+    """A float64 scalar that differs when any weight differs (position-weighted sum)."""
+    total = torch.zeros((), dtype=torch.float64)
+    for k, p in enumerate(model.parameters()):
+        flat = p.detach().double().flatten().cpu()
+        weights = torch.arange(1, flat.numel() + 1, dtype=torch.float64) / flat.numel()
+        total += (k + 1) * (flat * weights).sum()
+    return total
+
+
+def gathered_fingerprints(model: nn.Module, ctx: DistributedContext, device: torch.device
+                          ) -> list[float]:
+    """Every rank's parameter fingerprint (rank order); equal when DDP kept them in sync."""
+    mine = parameter_fingerprint(model).to(device)
+    if ctx.world_size <= 1:
+        return [float(mine)]
+    everyone = [torch.zeros_like(mine) for _ in range(ctx.world_size)]
+    dist.all_gather(everyone, mine)
+    return [float(t) for t in everyone]
+
+
 def pick_device(name: str, ctx: DistributedContext) -> torch.device:
     """'auto' -> cuda (this rank's GPU) when present, else cpu; otherwise as given."""
     if name == "auto":
@@ -221,6 +242,7 @@ class TrainResult:
     run_dir: Path
     interrupted: bool = False
     seconds: float = 0.0
+    rank_fingerprints: list[float] = field(default_factory=list)
 
 
 ProgressFactory = Callable[[int, str], Any]
@@ -291,9 +313,16 @@ class Trainer:
 
     # --- the loop ----------------------------------------------------------------------
     def _budget_left(self, started: float) -> bool:
-        if self.cfg.max_steps is not None and self.step >= self.cfg.max_steps:
-            return False
-        return self.cfg.time_budget_s is None or time.monotonic() - started < self.cfg.time_budget_s
+        """Whether to take another step; under torchrun all ranks agree (or DDP would hang)."""
+        over_steps = self.cfg.max_steps is not None and self.step >= self.cfg.max_steps
+        over_time = (self.cfg.time_budget_s is not None
+                     and time.monotonic() - started >= self.cfg.time_budget_s)
+        stop = over_steps or over_time
+        if self.ctx.world_size > 1 and self.cfg.time_budget_s is not None:
+            flag = torch.tensor([1.0 if stop else 0.0], device=self.device)
+            dist.all_reduce(flag, op=dist.ReduceOp.MAX)
+            stop = bool(flag.item() > 0)
+        return not stop
 
     def _train_epoch(self, started: float) -> dict[str, float]:
         self.model.train()
@@ -360,5 +389,9 @@ class Trainer:
         except KeyboardInterrupt:
             interrupted = True
             self._save(metrics, is_best=not (self.run_dir / BEST_NAME).exists())
+        fingerprints = [] if interrupted else gathered_fingerprints(self.model, self.ctx,
+                                                                     self.device)
+        if len(set(fingerprints)) > 1:
+            raise RunError(f"distributed ranks ended with different weights: {fingerprints}")
         return TrainResult(self.epoch, self.step, metrics, self.best, self.run_dir,
-                           interrupted, time.monotonic() - started)
+                           interrupted, time.monotonic() - started, fingerprints)

@@ -195,6 +195,8 @@ def train(
         stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
                                       "seconds": round(result.seconds, 1),
                                       "last": result.metrics, "best": result.best,
+                                      "world_size": ctx.world_size,
+                                      "rank_fingerprints": result.rank_fingerprints,
                                       "run": str(out)}))
     if result.interrupted:
         warn(f"interrupted: saved {out / LAST_NAME}; continue with --resume")
