@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import torch
 
-from geograph_cli.geometry import Equirectangular, Pinhole, pixel_to_local
+from geograph_cli.geometry import Equirectangular, Pinhole, local_to_pixel, pixel_to_local
 from geograph_cli.model.geonet import (
     GeoNet,
     geo_inputs,
@@ -132,3 +132,24 @@ def test_geo_loss_without_known_positions_is_zero() -> None:
     value = geo_loss(refined, torch.full((3, 2), float("nan")), 10.0)
     assert float(value.detach()) == 0.0
     value.backward()
+
+
+def test_relative_encoding_agrees_across_views_of_one_object() -> None:
+    """A ground point seen from two cameras gets the same scene position in both views."""
+    obj = np.array([6.0, 4.0])
+    cams = [Equirectangular(512, 256), Pinhole(400, 300, 80.0)]
+    cam_pos = torch.tensor([[0.0, 0.0], [10.0, -6.0]])
+    headings = [15.0, 320.0]
+    xs, ys = [], []
+    for cam, pos, heading in zip(cams, cam_pos.numpy(), headings, strict=True):
+        x, y = local_to_pixel(cam, heading, obj[0] - pos[0], obj[1] - pos[1], height_m=2.5)
+        assert np.isfinite(x) and np.isfinite(y)
+        xs.append(float(x))
+        ys.append(float(y))
+    params = camera_params([c.to_dict() for c in cams]).index(torch.tensor([0, 1]))
+    ground = ground_offsets(params, torch.tensor(headings), torch.tensor(xs), torch.tensor(ys),
+                            torch.full((2,), 2.5))
+    centre = cam_pos.mean(0)
+    enc = node_metadata("relative", cam_pos - centre, torch.tensor(headings), ground, 20.0)
+    expected = (torch.tensor(obj, dtype=torch.float32) - centre) / 20.0
+    assert torch.allclose(enc[:, :2], expected.expand(2, 2), atol=1e-4)
