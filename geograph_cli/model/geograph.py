@@ -221,13 +221,20 @@ def node_inputs(model: GeoGraphModel, batch: SceneBatch, flat: torch.Tensor,
                 view: torch.Tensor, anchor: torch.Tensor, geometry: NodeGeometry
                 ) -> torch.Tensor:
     """Node input vectors (n, node_dim): anchor-cell feature || metadata || box / size."""
+    feats = gather_node_features(flat, view, anchor, model.config.detector.anchors_per_cell)
+    return node_inputs_from_features(model, batch, feats, view, geometry)
+
+
+def node_inputs_from_features(model: GeoGraphModel, batch: SceneBatch, feats: torch.Tensor,
+                              view: torch.Tensor, geometry: NodeGeometry) -> torch.Tensor:
+    """(n, node_dim) from already gathered node features (n, C) (e.g. cached at map time)."""
     cfg = model.config
-    feats = gather_node_features(flat, view, anchor, cfg.detector.anchors_per_cell)
-    centres = scene_centres(batch.cam_local.to(flat.dtype), batch.view_scene, batch.num_scenes)
+    dtype = geometry.boxes.dtype
+    centres = scene_centres(batch.cam_local.to(dtype), batch.view_scene, batch.num_scenes)
     cam_offset = geometry.cam_local - centres[batch.view_scene[view]]
-    meta = node_metadata(cfg.metadata, cam_offset, batch.cam_heading_deg.to(flat.dtype)[view],
+    meta = node_metadata(cfg.metadata, cam_offset, batch.cam_heading_deg.to(dtype)[view],
                          geometry.ground, cfg.metric_scale_m)
-    return torch.cat([feats, meta.to(feats.dtype), geometry.boxes_norm.to(feats.dtype)], dim=1)
+    return torch.cat([feats.to(dtype), meta.to(dtype), geometry.boxes_norm.to(dtype)], dim=1)
 
 
 def _scene_graph(model: GeoGraphModel, batch: SceneBatch, output: DetectorOutput,
