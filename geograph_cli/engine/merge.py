@@ -126,8 +126,11 @@ def view_covariance(cam: np.ndarray, pos: np.ndarray, range_sigma_frac: float,
     """(N, 2, 2) covariance of per-view positions: range error along the ray, bearing
     error across it, both growing with the range from the camera (metres)."""
     d = pos - cam
-    rng = np.maximum(np.linalg.norm(d, axis=1), 1.0)
-    u = d / rng[:, None]
+    dist = np.linalg.norm(d, axis=1)
+    rng = np.maximum(dist, 1.0)
+    # A point at the camera has no ray direction: any unit vector gives the (isotropic
+    # at 1 m) covariance a full rank.
+    u = np.where(dist[:, None] > 1e-9, d / np.maximum(dist, 1e-9)[:, None], [0.0, 1.0])
     v = np.stack([-u[:, 1], u[:, 0]], axis=1)
     s_along = (range_sigma_frac * rng) ** 2
     s_across = (np.radians(bearing_sigma_deg) * rng) ** 2

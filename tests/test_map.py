@@ -1,0 +1,150 @@
+"""geograph map at the engine level: city-scale merge on a synthetic street with a truth
+detector and an oracle GNN, and the cached-feature path against the model's own inference."""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from geograph_cli.engine.inference import (
+    BatchDetector,
+    DetectionTable,
+    MapImages,
+    ModelEdgeScorer,
+    detect_images,
+    localise_detections,
+    read_model_input,
+)
+from geograph_cli.engine.mapping import associate_scene, map_frame, scene_detections
+from geograph_cli.errors import DataError
+from geograph_cli.geometry import LocalFrame, haversine_m
+from tests.map_fixtures import TruthRun, synth_data, tiny_model
+
+
+@pytest.fixture(autouse=True)
+def _one_thread() -> Iterator[None]:
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+@pytest.fixture(scope="module")
+def street(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return synth_data(tmp_path_factory.mktemp("street"), cameras=16, width=512, height=256,
+                      seed=5)
+
+
+def test_overlapping_scenes_merge_into_one_object_per_true_tree(street, tmp_path) -> None:
+    run = TruthRun(street, views=4)
+    # The scenes overlap: most images are in several of them.
+    appearances = np.bincount(np.concatenate(run.scenes))
+    assert appearances.max() >= 3 and len(run.scenes) > 1
+    result = run.run(tmp_path / "partial")
+
+    seen = np.unique(run.instance)
+    assert len(result.fused.east) == len(seen)
+    for k in range(len(result.fused.east)):
+        assert len(np.unique(run.instance[result.labels == k])) == 1
+    # Each scene found each of its trees once, so without the merge there would be
+    # duplicates: the scene objects outnumber the map objects.
+    per_scene = scene_detections(run.scenes, run.table.image)
+    scene_objects = sum(len(np.unique(run.instance[d])) for d in per_scene)
+    assert scene_objects > 2 * len(seen)
+
+    lat, lon = result.frame.to_geo(result.fused.east, result.fused.north)
+    errors = np.array([haversine_m(lat[k], lon[k],
+                                   *run.truth[run.instance[result.labels == k][0]])
+                       for k in range(len(lat))])
+    assert np.median(errors) < 0.5
+    assert errors.max() < 3.0
+    well_seen = result.fused.n_views >= 4
+    assert well_seen.sum() >= len(seen) // 2 and errors[well_seen].max() < 1.5
+    # The stated uncertainty covers the error for nearly all objects.
+    assert np.mean(errors <= 2.5 * result.fused.uncertainty_m) >= 0.9
+    assert result.stats.objects == len(seen) and result.stats.scenes == len(run.scenes)
+
+
+def test_associate_scene_never_joins_two_detections_of_one_image() -> None:
+    dets = np.array([3, 4, 5])
+    det_image = np.array([0, 0, 0, 7, 7, 8])
+    scores = np.ones((3, 3))
+    groups, group_score = associate_scene(scores, dets, det_image, np.linspace(0, 1, 6),
+                                          "cannot_link", 0.5)
+    for g in groups:
+        assert len(np.unique(det_image[g])) == len(g)
+    assert sorted(np.concatenate(groups).tolist()) == [3, 4, 5]
+    assert len(group_score) == len(groups)
+    assert associate_scene(np.zeros((0, 0)), np.zeros(0, int), det_image, np.zeros(6),
+                           "cc", 0.5) == ([], pytest.approx(np.zeros(0)))
+
+
+def test_scene_detections_lists_each_scene_images_detections() -> None:
+    det_image = np.array([2, 0, 2, 1])
+    per_scene = scene_detections([[0, 2], [1], [3]], det_image)
+    assert per_scene[0].tolist() == [1, 0, 2]
+    assert per_scene[1].tolist() == [3]
+    assert per_scene[2].tolist() == []
+
+
+def test_cached_features_reproduce_the_models_own_scene_inference(street) -> None:
+    """Stage A + B on cached float16 features give the edge scores and positions that
+    infer_scenes computes from the whole detector output."""
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.model.geograph import infer_scenes
+
+    data = PreparedDataset.open(street)
+    scene = data.scenes[0]
+    model = tiny_model(image_hw=(128, 256))
+    dataset = SceneDataset([scene], data.cameras, data.annotations, data.image_path,
+                           data.classes, (128, 256), AugmentConfig.off())
+    batch = collate_scenes([dataset[0]])
+    thr = 0.005  # random weights score about 0.01 everywhere: keep some detections
+    reference = infer_scenes(model, batch, score_thr=thr)[0]
+    assert len(reference.scores) > 10
+
+    cams = [data.cameras[i] for i in scene.image_ids]
+    images = MapImages.from_records(cams, [data.image_path(i) for i in scene.image_ids],
+                                    (128, 256))
+    detector = BatchDetector(model, thr, 0.5)
+    chunks = list(detect_images(detector, images, list(range(len(cams))), 2, 0, 100))
+    table = DetectionTable.concat([c.table for c in chunks], 16)
+    assert len(table) == len(reference.scores)
+    np.testing.assert_allclose(table.boxes_model, reference.boxes, atol=0.05)
+    frame = map_frame(images)
+    probs = ModelEdgeScorer(model, images, table, frame)([np.arange(len(table))])[0]
+    np.testing.assert_allclose(probs, reference.edge_scores, atol=5e-3)
+
+    places = localise_detections(model, images, table, frame)
+    ref_frame = LocalFrame(*batch.scene_origin[0].tolist())
+    lat_ref, lon_ref = ref_frame.to_geo(reference.east, reference.north)
+    lat, lon = frame.to_geo(places.pos[:, 0], places.pos[:, 1])
+    assert haversine_m(lat, lon, lat_ref, lon_ref).max() < 0.05
+    # Original-image boxes are the model-input boxes scaled to the file's pixel size.
+    sx = cams[0].width / 256
+    np.testing.assert_allclose(table.boxes_image[:, 2], table.boxes_model[:, 2] * sx, rtol=1e-5)
+
+
+def test_read_model_input_refuses_truncated_and_unreadable_images(street, tmp_path) -> None:
+    from geograph_cli.data.index import PreparedDataset
+
+    data = PreparedDataset.open(street)
+    source = data.image_path(next(iter(data.cameras)))
+    tensor, width, height = read_model_input(source, (128, 256))
+    assert tensor.shape == (3, 128, 256) and (width, height) == (512, 256)
+    # Cut deep, OpenCV gives up; cut near the end, it would return a grey-filled picture.
+    for keep in (source.stat().st_size // 2, source.stat().st_size - 300):
+        cut = tmp_path / f"cut{keep}.jpg"
+        cut.write_bytes(source.read_bytes()[:keep])
+        with pytest.raises(DataError, match="truncated|not a readable") as info:
+            read_model_input(cut, (128, 256))
+        assert str(cut) in str(info.value)
+    junk = tmp_path / "junk.jpg"
+    junk.write_bytes(b"not a picture")
+    with pytest.raises(DataError, match="junk.jpg"):
+        read_model_input(junk, (128, 256))
