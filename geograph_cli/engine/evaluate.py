@@ -1,21 +1,42 @@
-"""Scoring model output against ground truth, scene by scene: the paper's three metrics.
+"""Scoring model output and maps against ground truth: the paper's metrics.
 
 A SceneEvaluator collects, over a split: every view's detections against its boxes
 (detection mAP@0.5), every scene's edge scores against the instances the detections
 matched (re-ID mAP and edge P/R/F1, metrics.reid), and every predicted object's position
 against the true object it stands for (geo error, haversine metres).
+
+``evaluate_model`` runs a trained model (and optionally the geometry-only baseline) over
+a split's scenes into SceneEvaluators; ``evaluate_map`` scores a map file's objects
+against the split's true objects by greedy matching in score order (metrics.geo).
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from geograph_cli.engine.batch import SceneBatch
+from geograph_cli.errors import DataError, RunError
 from geograph_cli.geometry import LocalFrame, haversine_m
 from geograph_cli.metrics.detection import box_iou_np, evaluate_detections
+from geograph_cli.metrics.geo import (
+    MapMetrics,
+    Matching,
+    PRCurve,
+    map_metrics,
+    match_greedy,
+    precision_recall_curve,
+)
 from geograph_cli.metrics.reid import SceneEdges, reid_metrics, scene_edges
+
+if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model or map is evaluated
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.data.records import SceneRecord
+    from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
 
 MATCH_IOU = 0.5
 
@@ -52,6 +73,8 @@ class SceneEvaluator:
     truths: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     edges: list[SceneEdges] = field(default_factory=list)
     geo_errors_m: list[float] = field(default_factory=list)
+    # (pred_lat, pred_lon, true_lat, true_lon) degrees of each scored object, for plots.
+    geo_pairs: list[tuple[float, float, float, float]] = field(default_factory=list)
     n_objects: int = 0
     n_true_objects: int = 0
 
@@ -97,7 +120,7 @@ class SceneEvaluator:
         """Error of each predicted object against the true object most of its detections
         matched; each true object scored once (by its best-supported prediction)."""
         self.n_objects += len(object_lat)
-        best: dict[int, tuple[int, float]] = {}
+        best: dict[int, tuple[int, float, int]] = {}
         for k in range(len(object_lat)):
             ids = det_object[(object_id == k) & (det_object >= 0)]
             ids = ids[np.isin(ids, list(truth_latlon))]
@@ -109,8 +132,11 @@ class SceneEvaluator:
             err = float(haversine_m(object_lat[k], object_lon[k], lat, lon))
             support = int(counts.max())
             if inst not in best or support > best[inst][0]:
-                best[inst] = (support, err)
-        self.geo_errors_m.extend(err for _, err in best.values())
+                best[inst] = (support, err, k)
+        for inst, (_, err, k) in best.items():
+            self.geo_errors_m.append(err)
+            self.geo_pairs.append((float(object_lat[k]), float(object_lon[k]),
+                                   *truth_latlon[inst]))
 
     def summary(self) -> dict[str, float]:
         """det_map, det_ap_<class>, reid_map, edge_precision/recall/f1, geo error stats."""
@@ -131,3 +157,285 @@ class SceneEvaluator:
         out["geo_p90_m"] = float(np.percentile(errs, 90)) if len(errs) else float("nan")
         out["geo_matched"] = float(len(errs))
         return out
+
+    def edge_curve(self) -> tuple[np.ndarray, np.ndarray]:
+        """Pooled re-ID precision and recall (K,) as the edge threshold falls (ties cut
+        together, the contamination rule of metrics.reid)."""
+        if not self.edges:
+            return np.zeros(0), np.zeros(0)
+        scores = np.concatenate([e.scores for e in self.edges])
+        is_tp = np.concatenate([e.is_tp for e in self.edges])
+        n_pos = sum(e.n_positive for e in self.edges)
+        order = np.argsort(-scores, kind="stable")
+        scores, tp = scores[order], np.cumsum(is_tp[order])
+        cut = np.flatnonzero(np.append(np.diff(scores) != 0, True)) if len(scores) else \
+            np.zeros(0, dtype=int)
+        precision = tp[cut] / (cut + 1)
+        recall = tp[cut] / n_pos if n_pos else np.zeros(len(cut))
+        return precision, recall
+
+
+# --- maps against the truth (geograph eval --haversine) ---------------------------------
+
+
+@dataclass(frozen=True)
+class TruthObjects:
+    """T true objects of a split: lat, lon (T,) degrees; difficult (T,) bool;
+    instance_id (T,) the dataset's ids; class_name: T names."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    difficult: np.ndarray
+    instance_id: np.ndarray
+    class_name: list[str]
+
+    def __len__(self) -> int:
+        return len(self.lat)
+
+
+@dataclass(frozen=True)
+class PredictedObjects:
+    """P map objects: lat, lon, score (P,), read from a map file's objects layer."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    score: np.ndarray
+    path: Path
+
+    def __len__(self) -> int:
+        return len(self.lat)
+
+
+def split_image_ids(dataset: PreparedDataset, split: str | None) -> set[str]:
+    """Image ids of a split: the images of its scenes and the cameras tagged with it."""
+    if split is None:
+        return set(dataset.cameras)
+    ids = {i for s in dataset.scenes_in(split) for i in s.image_ids}
+    ids |= {i for i, c in dataset.cameras.items() if c.split == split}
+    return ids
+
+
+def truth_objects(dataset: PreparedDataset, split: str | None,
+                  classes: set[str] | None = None) -> TruthObjects:
+    """The true objects seen in a split's images: unique instance ids with a known position.
+
+    An object's position is the mean of its annotations' positions (they agree in every
+    supported format); it is difficult when all its annotations in the split are.
+    DataError when the split has no image or no object with a known position.
+    """
+    ids = split_image_ids(dataset, split)
+    if not ids:
+        raise DataError(f"no images in split {split!r}", path=dataset.root)
+    found: dict[int, list] = {}
+    for image_id in sorted(ids):
+        for ann in dataset.annotations.get(image_id, []):
+            if ann.instance_id < 0 or not (np.isfinite(ann.obj_lat) and np.isfinite(ann.obj_lon)):
+                continue
+            if classes is not None and ann.class_name not in classes:
+                continue
+            found.setdefault(int(ann.instance_id), []).append(ann)
+    if not found:
+        raise DataError(f"split {split!r} has no object with an instance id and a known "
+                        "position to score against", path=dataset.root)
+    keys = sorted(found)
+    lat = np.array([np.mean([a.obj_lat for a in found[k]]) for k in keys])
+    lon = np.array([np.mean([a.obj_lon for a in found[k]]) for k in keys])
+    difficult = np.array([all(a.difficult for a in found[k]) for k in keys], dtype=bool)
+    return TruthObjects(lat, lon, difficult, np.array(keys, dtype=np.int64),
+                        [found[k][0].class_name for k in keys])
+
+
+def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score"
+                     ) -> PredictedObjects:
+    """The Point objects of a map (.gpkg layer ``layer``, or a .geojson file) in degrees.
+
+    A layer in another CRS is reprojected to EPSG:4326; one without a CRS is refused (its
+    coordinates could be anything). DataError naming the file for a missing layer, a
+    missing or non-numeric score column, or geometry that is not points.
+    """
+    import geopandas as gpd
+    import pyogrio
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("map file not found", path=path)
+    suffix = path.suffix.lower()
+    if suffix not in (".gpkg", ".geojson", ".json"):
+        raise DataError(f"unsupported map format {path.suffix or '(none)'} (use .gpkg or "
+                        ".geojson)", path=path)
+    try:
+        layers = [str(n) for n in pyogrio.list_layers(path)[:, 0]]
+    except Exception as exc:  # pyogrio raises several error types for unreadable files
+        raise DataError(f"not a readable map ({exc.__class__.__name__})", path=path) from exc
+    if suffix == ".gpkg" and layer not in layers:
+        raise DataError(f"no layer {layer!r} (layers: {', '.join(layers) or 'none'})", path=path)
+    try:
+        frame = gpd.read_file(path, layer=layer if suffix == ".gpkg" else None,
+                              engine="pyogrio")
+    except Exception as exc:
+        raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
+                        path=path) from exc
+    if score_column not in frame.columns:
+        raise DataError(f"layer {layer!r} has no {score_column!r} column (columns: "
+                        f"{', '.join(c for c in frame.columns if c != 'geometry') or 'none'})",
+                        path=path)
+    if len(frame) and frame.crs is None:
+        raise DataError(f"layer {layer!r} has no coordinate reference system; write it "
+                        "in EPSG:4326 or with its CRS", path=path)
+    if len(frame) and frame.crs.to_epsg() != 4326:
+        frame = frame.to_crs("EPSG:4326")
+    frame = frame[frame.geometry.notna() & ~frame.geometry.is_empty]
+    if len(frame) and not (frame.geometry.geom_type == "Point").all():
+        kinds = sorted(set(frame.geometry.geom_type) - {"Point"})
+        raise DataError(f"layer {layer!r} holds {', '.join(kinds)} geometry, not points",
+                        path=path)
+    try:
+        score = np.asarray(frame[score_column], dtype=float)
+    except (TypeError, ValueError):
+        raise DataError(f"column {score_column!r} is not numeric", path=path) from None
+    if not np.all(np.isfinite(score)):
+        raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
+    return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
+                            np.asarray(frame.geometry.x, dtype=float), score, path)
+
+
+@dataclass(frozen=True)
+class MapEvaluation:
+    """A map scored against the truth: metrics (MapMetrics), the matching at the error
+    threshold, and a precision/recall curve per threshold (metres -> PRCurve)."""
+
+    metrics: MapMetrics
+    matching: Matching
+    curves: dict[float, PRCurve]
+    pred: PredictedObjects
+    truth: TruthObjects
+
+
+def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
+                 thresholds: tuple[float, ...] = (2.0, 4.0, 8.0), max_dist_m: float = 4.0
+                 ) -> MapEvaluation:
+    """Greedy score-order matching at each threshold (metrics.geo, the Pasadena trees
+    protocol) and the geo error of the matches within max_dist_m (metres)."""
+    metrics = map_metrics(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
+                          thresholds, max_dist_m)
+    curves = {float(t): precision_recall_curve(
+        match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
+                     float(t)), pred.score) for t in thresholds}
+    matching = match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon,
+                            truth.difficult, max_dist_m)
+    return MapEvaluation(metrics, matching, curves, pred, truth)
+
+
+# --- a model on a split (geograph eval --model) -----------------------------------------
+
+
+@dataclass
+class LoadedModel:
+    """A GeoGraph model rebuilt from its run, in eval mode, with its classes."""
+
+    model: GeoGraphModel
+    classes: list[str]
+    source: Path
+
+    @property
+    def config(self) -> GeoGraphConfig:
+        return self.model.config
+
+
+def load_geograph_model(run: Path) -> LoadedModel:
+    """A run folder or checkpoint -> its GeoGraph model; RunError for a detector-only run."""
+    from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
+    from geograph_cli.engine.tasks import GEOGRAPH_KIND, build_task
+
+    path = resolve_checkpoint(Path(run))
+    ckpt = load_checkpoint(path)
+    if ckpt.model_kind != GEOGRAPH_KIND:
+        raise RunError(f"{path}: a {ckpt.model_kind!r} run cannot re-identify or localise; "
+                       "evaluate a run trained with --stage all")
+    task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes, load_weights=False)
+    task.model.load_state_dict(ckpt.model_state)
+    task.model.eval()
+    return LoadedModel(task.model, list(ckpt.classes), path)  # type: ignore[arg-type]
+
+
+def split_scenes(dataset: PreparedDataset, split: str | None) -> list[SceneRecord]:
+    """The scenes of a split that have images; DataError when there are none."""
+    scenes = [s for s in dataset.scenes_in(split) if s.image_ids]
+    if not scenes:
+        known = sorted({s.split for s in dataset.scenes})
+        raise DataError(f"no scenes in split {split!r} (splits here: "
+                        f"{', '.join(known) or 'none'}; run geograph group)", path=dataset.root)
+    return scenes
+
+
+@dataclass
+class ModelEvaluation:
+    """Evaluators by method name ('ours', 'geometry') and what was run."""
+
+    evaluators: dict[str, SceneEvaluator]
+    n_scenes: int
+    n_views: int
+    views: int | None
+
+
+def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | None,
+                   views: int | None = None, score_thr: float = 0.3,
+                   cluster: str | None = None, scenes_per_batch: int = 2,
+                   geometry: bool = False, progress: Callable[[int, int], None] | None = None
+                   ) -> ModelEvaluation:
+    """Run a model on a split's scenes (each cut to its first ``views`` images) and score it.
+
+    Detection mAP uses every decoded detection (the whole score range); re-ID and geo error
+    use the detections kept at score_thr, clustered with ``cluster`` ('cc' | 'cannot_link',
+    default the model's). With geometry, the geometry-only baseline (engine.baselines)
+    re-associates the same detections from bearings alone and is scored beside it.
+    """
+    import torch
+
+    from geograph_cli.engine.baselines import geometry_association
+    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.engine.tasks import add_detections
+    from geograph_cli.model.detector import DetectionDecoder
+    from geograph_cli.model.geograph import infer_scenes, scene_views
+
+    model, cfg = loaded.model, loaded.config
+    shared = set(loaded.classes) & set(dataset.classes)
+    if not shared:
+        raise DataError(f"the dataset's classes ({', '.join(dataset.classes) or 'none'}) "
+                        f"share none with the model's ({', '.join(loaded.classes)})",
+                        path=dataset.root)
+    scenes = split_scenes(dataset, split)
+    data = SceneDataset(scenes, dataset.cameras, dataset.annotations, dataset.image_path,
+                        loaded.classes, cfg.detector.image_size, AugmentConfig.off(),
+                        max_views=views)
+    loader = torch.utils.data.DataLoader(data, batch_size=scenes_per_batch, shuffle=False,
+                                         num_workers=0, collate_fn=collate_scenes)
+    names = ["ours"] + (["geometry"] if geometry else [])
+    evaluators = {n: SceneEvaluator(cfg.detector.num_classes, loaded.classes,
+                                    cfg.edge_threshold) for n in names}
+    decoder = DetectionDecoder(cfg.detector)
+    done = n_views = 0
+    device = next(model.parameters()).device
+    with torch.no_grad():
+        for batch in loader:
+            batch = batch.to(device)
+            n_views += batch.num_views
+            add_detections(evaluators["ours"], batch, decoder(model.detector(batch.images)))
+            results = infer_scenes(model, batch, score_thr=score_thr, cluster=cluster)
+            for scene_views_, r in zip(scene_views(batch), results, strict=True):
+                evaluators["ours"].add_association(
+                    batch, r.scene, scene_views_, r.view, r.boxes, r.scores, r.edge_scores,
+                    r.object_id, r.object_lat, r.object_lon)
+                if geometry:
+                    g = geometry_association(batch, r.view, r.boxes)
+                    evaluators["geometry"].add_association(
+                        batch, r.scene, scene_views_, r.view, r.boxes, r.scores,
+                        g.edge_scores, g.object_id, g.object_lat, g.object_lon)
+            done += batch.num_scenes
+            if progress is not None:
+                progress(done, len(scenes))
+    if geometry:
+        # Same detector, same detections: the baseline differs in association only.
+        evaluators["geometry"].predictions = evaluators["ours"].predictions
+        evaluators["geometry"].truths = evaluators["ours"].truths
+    return ModelEvaluation(evaluators, len(scenes), n_views, views)

@@ -1,0 +1,183 @@
+"""geograph eval end to end: a map file against the truth, a tiny trained model, bad input."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import geopandas as gpd
+import numpy as np
+import pytest
+import shapely
+
+from geograph_cli.data.index import PreparedDataset
+from geograph_cli.engine.evaluate import truth_objects
+from geograph_cli.export import objects_layer, write_layers
+from geograph_cli.geometry import LocalFrame
+
+TINY = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
+        "--head-repeats", "1", "--gnn-hidden", "16", "--workers", "0", "--no-pretrained"]
+
+
+def _run(*args: object) -> None:
+    from geograph_cli.cli.main import run
+
+    with pytest.raises(SystemExit) as exit_info:
+        run([str(a) for a in args])
+    assert exit_info.value.code in (0, None)
+
+
+@pytest.fixture(scope="module")
+def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
+    """A tiny city with a test split and a 2-step model trained on it."""
+    root = tmp_path_factory.mktemp("evalcli")
+    _run("synth", root / "world", "--cameras", "16", "--width", "256", "--height", "128",
+         "--seed", "5", "--val-fraction", "0.25", "--test-fraction", "0.25")
+    _run("prepare", root / "world", "--out", root / "data")
+    _run("train", "--data", root / "data", "--out", root / "run", "--max-steps", "2",
+         "--seed", "1", *TINY)
+    _run("train", "--stage", "detector", "--data", root / "data", "--out", root / "det",
+         "--max-steps", "1", *TINY)
+    return {"root": root, "data": root / "data", "run": root / "run", "det": root / "det"}
+
+
+def _one_line(stderr: str) -> str:
+    lines = stderr.strip().splitlines()
+    assert len(lines) == 1, stderr
+    return lines[0]
+
+
+def _shifted_map(tiny: dict[str, Path], path: Path, shift_m: float, drop: int = 1,
+                 crs: str | None = None) -> int:
+    """The test split's true objects moved shift_m metres east, minus `drop` of them;
+    returns the number of non-difficult true objects."""
+    truth = truth_objects(PreparedDataset.open(tiny["data"]), "test")
+    frame = LocalFrame.around(truth.lat, truth.lon)
+    e, n = frame.to_local(truth.lat, truth.lon)
+    lat, lon = frame.to_geo(np.asarray(e) + shift_m, n)
+    keep = np.flatnonzero(~truth.difficult)[drop:]
+    layer = objects_layer(np.asarray(lat)[keep], np.asarray(lon)[keep],
+                          np.linspace(1, 0.5, len(keep)), np.full(len(keep), 2),
+                          np.ones(len(keep)))
+    if crs is None:
+        write_layers(path, {"objects": layer})
+    else:
+        layer.to_crs(crs).to_file(path, layer="objects", driver="GPKG", engine="pyogrio")
+    return int((~truth.difficult).sum())
+
+
+def test_haversine_map_against_the_truth(cli, tiny, tmp_path) -> None:
+    n_true = _shifted_map(tiny, tmp_path / "m.gpkg", shift_m=3.0)
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+              "--json", tmp_path / "m.json", "--plots", tmp_path / "plots")
+    assert res.code == 0, res.stderr
+    assert "precision" in res.stdout and "geo error" in res.stdout
+    got = json.loads((tmp_path / "m.json").read_text())["haversine"]
+    by = {t["max_dist_m"]: t for t in got["thresholds"]}
+    # Every prediction is 3 m from its object: none within 2 m, all within 4 and 8 m.
+    assert by[2.0]["tp"] == 0 and by[4.0]["tp"] == n_true - 1 and by[8.0]["fp"] == 0
+    assert by[4.0]["recall"] == pytest.approx((n_true - 1) / n_true)
+    assert got["error"]["mean_m"] == pytest.approx(3.0, abs=0.05)
+    for name in ("haversine_error_hist.png", "haversine_pr.png", "haversine_map.png"):
+        image = cv2.imread(str(tmp_path / "plots" / name))
+        assert image is not None and image.shape[0] > 100 and image.std() > 5, name
+
+    # The same map in Web Mercator is reprojected and scores the same.
+    _shifted_map(tiny, tmp_path / "web.gpkg", shift_m=3.0, crs="EPSG:3857")
+    res = cli("eval", "--haversine", tmp_path / "web.gpkg", "--truth", tiny["data"],
+              "--json", tmp_path / "web.json")
+    assert res.code == 0, res.stderr
+    assert json.loads((tmp_path / "web.json").read_text())["haversine"]["thresholds"] == \
+        got["thresholds"]
+
+
+def test_model_with_baselines_json_and_plots(cli, tiny, tmp_path) -> None:
+    res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--baselines",
+              "--json", tmp_path / "e.json", "--plots", tmp_path / "p", "--score-thr", "0.05")
+    assert res.code == 0, res.stderr
+    for row in ("geometry only", "appearance only", "not given", "GeoGraph (ours)"):
+        assert row in res.stdout, row
+    payload = json.loads((tmp_path / "e.json").read_text())["model"]
+    assert payload["methods"]["appearance"] == "not given"
+    for method in ("geometry", "ours"):
+        figures = payload["methods"][method]
+        for key in ("det_map", "det_ap_tree", "reid_map", "edge_precision", "edge_recall",
+                    "edge_f1", "geo_mae_m", "geo_median_m", "geo_p90_m"):
+            assert key in figures, (method, key)
+    # Same detector, same detections: the geometry row differs in association only.
+    assert payload["methods"]["geometry"]["det_map"] == payload["methods"]["ours"]["det_map"] \
+        or np.isnan(payload["methods"]["ours"]["det_map"])
+    for name in ("model_error_hist.png", "model_reid_pr.png", "model_map.png"):
+        assert cv2.imread(str(tmp_path / "p" / name)) is not None, name
+
+
+def test_views_cut_scenes_and_appearance_model_row(cli, tiny, tmp_path) -> None:
+    res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--views", "2",
+              "--appearance-model", tiny["run"], "--cluster", "cc", "--json", tmp_path / "v.json")
+    assert res.code == 0, res.stderr
+    # The run used camera metadata, so the appearance-only row warns it is not one.
+    assert "--metadata none" in res.stderr
+    payload = json.loads((tmp_path / "v.json").read_text())["model"]
+    assert payload["views"] == 2 and isinstance(payload["methods"]["appearance"], dict)
+    assert "appearance only" in res.stdout
+
+
+@pytest.mark.filterwarnings("ignore:'crs' was not provided")
+def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
+    layer = objects_layer(np.array([34.1]), np.array([-118.1]), np.array([0.5]), np.array([2]),
+                          np.array([1.0]))
+    write_layers(tmp_path / "trees.gpkg", {"trees": layer})
+    layer.drop(columns=["score"]).to_file(tmp_path / "noscore.gpkg", layer="objects",
+                                          driver="GPKG", engine="pyogrio")
+    gpd.GeoDataFrame({"score": [0.5]}, geometry=[shapely.Point(1, 2)]).to_file(
+        tmp_path / "nocrs.gpkg", layer="objects", driver="GPKG", engine="pyogrio")
+    cases = [("trees.gpkg", "no layer 'objects'"), ("noscore.gpkg", "no 'score' column"),
+             ("nocrs.gpkg", "no coordinate reference system")]
+    for name, message in cases:
+        res = cli("eval", "--haversine", tmp_path / name, "--truth", tiny["data"])
+        assert res.code == 1, (name, res.stderr)
+        line = _one_line(res.stderr)
+        assert message in line and name in line
+    write_layers(tmp_path / "ok.gpkg", {"objects": layer})
+    res = cli("eval", "--haversine", tmp_path / "ok.gpkg", "--truth", tiny["data"],
+              "--split", "nosuch")
+    assert res.code == 1 and "no images in split 'nosuch'" in _one_line(res.stderr)
+    res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--split", "nosuch")
+    assert res.code == 1 and "no scenes in split 'nosuch'" in _one_line(res.stderr)
+    res = cli("eval", "--model", tiny["det"], "--data", tiny["data"])
+    assert res.code == 1 and "--stage all" in _one_line(res.stderr)
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        ([], "--haversine"),
+        (["--model", "RUN"], "--data"),
+        (["--haversine", "MAP"], "--truth"),
+        (["--model", "RUN", "--data", "DATA", "--cluster", "single"], "--cluster"),
+        (["--model", "RUN", "--data", "DATA", "--views", "0"], "--views"),
+        (["--model", "RUN", "--data", "DATA", "--score-thr", "1.5"], "--score-thr"),
+        (["--haversine", "MAP", "--truth", "DATA", "--max-dist", "-1"], "--max-dist"),
+        (["--haversine", "MAP", "--truth", "DATA", "--baselines"], "--baselines"),
+        (["--model", "nowhere/", "--data", "DATA"], "nowhere"),
+    ],
+)
+def test_bad_arguments_exit_2_with_one_line(cli, tiny, tmp_path, args, message) -> None:
+    subst = {"RUN": tiny["run"], "DATA": tiny["data"], "MAP": tmp_path / "m.gpkg"}
+    _shifted_map(tiny, tmp_path / "m.gpkg", 1.0)
+    res = cli("eval", *[subst.get(a, a) for a in args])
+    assert res.code == 2, res.stderr
+    assert message in _one_line(res.stderr)
+
+
+def test_existing_json_needs_overwrite(cli, tiny, tmp_path) -> None:
+    _shifted_map(tiny, tmp_path / "m.gpkg", 1.0)
+    (tmp_path / "e.json").write_text("mine")
+    base = ["eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"], "--json",
+            tmp_path / "e.json"]
+    res = cli(*base)
+    assert res.code == 2 and "--overwrite" in res.stderr
+    assert (tmp_path / "e.json").read_text() == "mine"
+    res = cli(*base, "--overwrite")
+    assert res.code == 0 and "haversine" in json.loads((tmp_path / "e.json").read_text())
