@@ -57,13 +57,15 @@ def _command_module_names() -> list[str]:
     return sorted(names, key=lambda n: (rank.get(n, len(rank)), n))
 
 
-for _name in _command_module_names():
+COMMANDS = _command_module_names()
+for _name in COMMANDS:
     importlib.import_module(f"{commands.__name__}.{_name}").register(app)
 
 
 def _command_path(argv: Sequence[str]) -> str:
+    """'geograph CMD' for a known subcommand, else 'geograph' (for messages and hints)."""
     sub = next((a for a in argv if not a.startswith("-")), None)
-    return f"geograph {sub}" if sub else "geograph"
+    return f"geograph {sub}" if sub in COMMANDS else "geograph"
 
 
 def run(argv: Sequence[str] | None = None) -> None:
