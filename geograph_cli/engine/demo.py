@@ -1,0 +1,229 @@
+"""``geograph demo`` as a library: the whole job on a small synthetic city, in minutes.
+
+synth -> prepare -> group -> train (end to end, bounded wall time, CPU) -> map the test
+split to a GeoPackage -> eval (the map against the truth, and the model with the
+geometry-only baseline) -> JSON and PNG figures. Every stage calls the library, not a
+subprocess; the artefacts go under one folder:
+
+    OUT/world/        the synthetic city (Pasadena VOC layout + truth CSVs)
+    OUT/data/         the prepared index (index.gpkg)
+    OUT/run/          the training run (best.pt, last.pt, log.jsonl, config.json)
+    OUT/map.gpkg      the test split's map (objects, detections, cameras, rays)
+    OUT/eval.json     every figure
+    OUT/plots/        error histograms, precision/recall curves, error maps (PNG)
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from geograph_cli.engine.evaluate import MapEvaluation, ModelEvaluation
+
+Log = Callable[[str], None]
+
+
+@dataclass(frozen=True)
+class DemoConfig:
+    """The demo's city, model and budget.
+
+    cameras / width / height / seed: the synthetic city (panoramas, pixels); image_size:
+    model input (width, height) pixels, multiples of 128; fpn_* / head_repeats / gnn_hidden:
+    model size (Lite0 backbone from the packaged ImageNet weights); minutes: training wall
+    time; max_steps: a step cap as well (tests); scenes_per_batch: scenes per step.
+    """
+
+    cameras: int = 64
+    width: int = 512
+    height: int = 256
+    seed: int = 7
+    image_size: tuple[int, int] = (512, 256)
+    fpn_channels: int = 32
+    fpn_cells: int = 2
+    head_repeats: int = 2
+    gnn_hidden: int = 64
+    pretrained: bool = True
+    minutes: float = 6.0
+    max_steps: int | None = None
+    epochs: int = 1000
+    scenes_per_batch: int = 2
+    lr: float = 1e-3
+    val_fraction: float = 0.15
+    test_fraction: float = 0.25
+    workers: int = 0
+
+
+@dataclass
+class DemoResult:
+    """What the demo made: artefact paths by name, the evaluations, stage seconds."""
+
+    paths: dict[str, Path]
+    map_eval: MapEvaluation | None
+    model_eval: ModelEvaluation
+    summaries: dict[str, dict[str, float] | str]
+    classes: list[str]
+    train: dict[str, Any]
+    seconds: dict[str, float] = field(default_factory=dict)
+
+
+def _timed(seconds: dict[str, float], stage: str, started: float) -> None:
+    seconds[stage] = round(time.perf_counter() - started, 1)
+
+
+def make_city(out: Path, cfg: DemoConfig) -> tuple[Path, Path]:
+    """Synthesise, prepare and group the city -> (world folder, prepared folder)."""
+    from geograph_cli.data.grouping import group_cameras
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.data.prepare import prepare_dataset
+    from geograph_cli.synth import SynthConfig, generate_city
+
+    world, data = out / "world", out / "data"
+    generate_city(SynthConfig(cameras=cfg.cameras, width=cfg.width, height=cfg.height,
+                              seed=cfg.seed, val_fraction=cfg.val_fraction,
+                              test_fraction=cfg.test_fraction), world)
+    prepare_dataset(world, data)
+    dataset = PreparedDataset.open(data)
+    # Every image also seeds a scene of its nearest cameras: overlapping scenes give the
+    # GNN more training graphs than the dataset's disjoint ones.
+    grouped = group_cameras(list(dataset.cameras.values()), radius_m=30.0, views=4)
+    existing = {frozenset(s.image_ids) for s in dataset.scenes}
+    dataset.replace_scenes([s for s in grouped if frozenset(s.image_ids) not in existing],
+                           source="group")
+    return world, data
+
+
+def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, Any]:
+    """Train GeoGraph end to end on the train split for cfg.minutes -> the train summary."""
+    import torch
+
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.samples import AugmentConfig, SceneDataset
+    from geograph_cli.engine.tasks import GeoGraphTask
+    from geograph_cli.engine.train import TrainConfig, Trainer, seed_everything
+    from geograph_cli.model.config import detector_preset
+    from geograph_cli.model.geograph import GeoGraphConfig
+
+    dataset = PreparedDataset.open(data)
+    width, height = cfg.image_size
+    det = detector_preset("cpu", num_classes=len(dataset.classes), image_size=(height, width))
+    det = replace(det, fpn_channels=cfg.fpn_channels, fpn_cells=cfg.fpn_cells,
+                  head_repeats=cfg.head_repeats, pretrained=cfg.pretrained)
+    model_cfg = GeoGraphConfig(detector=det, gnn_hidden=cfg.gnn_hidden)
+    train_cfg = TrainConfig(stage="all", epochs=cfg.epochs, max_steps=cfg.max_steps,
+                            time_budget_s=cfg.minutes * 60.0,
+                            scenes_per_batch=cfg.scenes_per_batch, lr=cfg.lr, seed=cfg.seed,
+                            workers=cfg.workers)
+    seed_everything(cfg.seed)
+    task = GeoGraphTask(model_cfg, dataset.classes, seed=cfg.seed)
+
+    def scenes(split: str, augment: AugmentConfig) -> SceneDataset:
+        return SceneDataset(dataset.scenes_in(split), dataset.cameras, dataset.annotations,
+                            dataset.image_path, dataset.classes, det.image_size, augment,
+                            cfg.seed)
+
+    train_set = scenes("train", AugmentConfig())
+    val_set = scenes("val", AugmentConfig.off())
+    log(f"training on {len(train_set)} scenes for {cfg.minutes:g} min "
+        f"({len(val_set)} scenes to validate)")
+    trainer = Trainer(task, train_cfg, train_set, val_set, run, torch.device("cpu"),
+                      extra={"classes": list(dataset.classes)})
+    (run / "config.json").write_text(json.dumps(
+        {"model_kind": task.model_kind, "model": task.model_config(),
+         "train": train_cfg.to_dict(), "classes": dataset.classes, "data": str(data)}, indent=2))
+    result = trainer.fit()
+    return {"epochs": result.epochs, "steps": result.steps, "seconds": round(result.seconds, 1),
+            "last": result.metrics, "best": result.best}
+
+
+def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
+    """Map the test split's images with the trained model -> the GeoPackage (H7's engine)."""
+    import torch
+
+    from geograph_cli.engine import inference as inf
+    from geograph_cli.engine import mapping as mp
+    from geograph_cli.export.vector import write_layers
+
+    loaded = inf.load_map_model(run, torch.device("cpu"))
+    cfg = loaded.model.config
+    options = mp.MapOptions(edge_thr=cfg.edge_threshold, cluster=cfg.cluster, workers=0)
+    inputs = mp.read_map_input(data, split="test")
+    mp.require_images(inputs, data)
+    images = inf.MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
+    store = mp.PartialStore(mp.partial_dir(out_map))
+    store.open(mp.run_manifest(loaded.path, images, inputs.scenes, options), False)
+    detector = inf.BatchDetector(loaded.model, options.score_thr, options.nms_iou, None)
+
+    def detect(indices: list[int]):  # type: ignore[no-untyped-def]
+        return inf.detect_images(detector, images, indices, options.batch_size, 0,
+                                 options.chunk_images)
+
+    result = mp.run_map(
+        images, inputs.scenes, loaded.classes, detect,
+        lambda table, frame: inf.ModelEdgeScorer(loaded.model, images, table, frame),
+        lambda table, frame: inf.localise_detections(loaded.model, images, table, frame),
+        store, options, cfg.detector.fpn_channels, mp.MapStats(), log)
+    write_layers(out_map, mp.map_layers(result), overwrite=True)
+    store.remove()
+    log(f"mapped {len(images)} test images: {result.stats.objects} objects")
+    return out_map
+
+
+def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
+    """Every stage on a fresh synthetic city under ``out`` (which must be empty)."""
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.evaluate import (
+        evaluate_map,
+        evaluate_model,
+        load_geograph_model,
+        read_map_objects,
+        truth_objects,
+    )
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    log(f"synthesising a city of {cfg.cameras} panoramas ({cfg.width}x{cfg.height})")
+    world, data = make_city(out, cfg)
+    _timed(seconds, "city", t)
+
+    t = time.perf_counter()
+    run = out / "run"
+    train = train_model(data, run, cfg, log)
+    _timed(seconds, "train", t)
+    log(f"trained {train['steps']} steps in {train['seconds']} s")
+
+    t = time.perf_counter()
+    map_path = map_test_split(data, run, out / "map.gpkg", log)
+    _timed(seconds, "map", t)
+
+    t = time.perf_counter()
+    dataset = PreparedDataset.open(data)
+    map_eval = evaluate_map(read_map_objects(map_path), truth_objects(dataset, "test"))
+    loaded = load_geograph_model(run)
+    model_eval = evaluate_model(loaded, dataset, "test", geometry=True)
+    summaries: dict[str, dict[str, float] | str] = {
+        "geometry": model_eval.evaluators["geometry"].summary(),
+        "appearance": "not given",
+        "ours": model_eval.evaluators["ours"].summary(),
+    }
+    _timed(seconds, "eval", t)
+    paths = {"world": world, "data": data, "run": run, "map": map_path}
+    return DemoResult(paths, map_eval, model_eval, summaries, loaded.classes, train, seconds)
+
+
+def demo_payload(result: DemoResult, cfg: DemoConfig) -> dict[str, Any]:
+    """Everything the demo measured, JSON-able."""
+    payload: dict[str, Any] = {
+        "config": asdict(cfg), "seconds": result.seconds, "train": result.train,
+        "paths": {k: str(v) for k, v in result.paths.items()},
+        "model": {"split": "test", "scenes": result.model_eval.n_scenes,
+                  "methods": result.summaries},
+    }
+    if result.map_eval is not None:
+        payload["haversine"] = result.map_eval.metrics.to_dict()
+    return payload

@@ -1,0 +1,58 @@
+"""geograph demo with a tiny budget: every artefact is written and the tables are printed."""
+
+from __future__ import annotations
+
+import json
+
+import cv2
+import pyogrio
+
+from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
+
+TINY_DEMO = ["--cameras", "16", "--image-size", "256x128", "--max-steps", "2",
+             "--minutes", "1", "--tiny", "--seed", "3"]
+
+
+def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
+    out = tmp_path / "demo"
+    res = cli("demo", "--out", out, *TINY_DEMO)
+    assert res.code == 0, res.stderr
+    # The stages, in order, on stderr; data tables on stdout.
+    for stage in ("synthesising", "training on", "trained 2 steps", "mapped"):
+        assert stage in res.stderr, stage
+    for text in ("geometry only", "appearance only", "GeoGraph (ours)", "not given",
+                 "map map.gpkg vs the truth", "artefacts", "eval.json"):
+        assert text in res.stdout, text
+
+    assert (out / "world" / "synth.json").is_file()
+    assert (out / "data" / "index.gpkg").is_file()
+    ckpt = load_checkpoint(resolve_checkpoint(out / "run"))
+    assert ckpt.model_kind == "geograph" and ckpt.step == 2
+    layers = set(pyogrio.list_layers(out / "map.gpkg")[:, 0])
+    assert "objects" in layers
+    payload = json.loads((out / "eval.json").read_text())
+    assert payload["train"]["steps"] == 2
+    assert {"geometry", "appearance", "ours"} <= set(payload["model"]["methods"])
+    assert [t["max_dist_m"] for t in payload["haversine"]["thresholds"]] == [2.0, 4.0, 8.0]
+    pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
+    assert len(pngs) == 6, pngs
+    for name in pngs:
+        assert cv2.imread(str(out / "plots" / name)) is not None, name
+        assert name in res.stdout
+    # Nothing half-written is left behind.
+    assert not list(out.rglob("*.tmp")) and not list(out.glob("*.partial"))
+
+
+def test_demo_refuses_a_busy_folder_and_bad_options(cli, tmp_path) -> None:
+    busy = tmp_path / "busy"
+    busy.mkdir()
+    (busy / "keep.txt").write_text("mine")
+    res = cli("demo", "--out", busy, *TINY_DEMO)
+    assert res.code == 2 and "--overwrite" in res.stderr
+    assert (busy / "keep.txt").read_text() == "mine"
+    for args, message in ((["--cameras", "4"], "--cameras"), (["--minutes", "0"], "--minutes"),
+                          (["--image-size", "300x100"], "--image-size")):
+        res = cli("demo", "--out", tmp_path / "new", *args)
+        assert res.code == 2 and message in res.stderr, res.stderr
+        assert len(res.stderr.strip().splitlines()) == 1
+        assert not (tmp_path / "new").exists()
