@@ -21,6 +21,7 @@ from geograph_cli.model.detector import (
     DetectorOutput,
     EfficientDetNet,
     decode_detections,
+    fuse_for_inference,
 )
 
 
@@ -131,3 +132,28 @@ def test_decoder_options_and_anchor_index() -> None:
     torch.testing.assert_close(dets.boxes, want)
     assert decode_detections(out, cfg, score_threshold=0.5, max_detections=2)[0].scores.numel() == 2
     assert decode_detections(out, cfg, score_threshold=0.99)[0].scores.numel() == 0
+
+
+def test_fused_inference_copy_matches_eval_model() -> None:
+    torch.manual_seed(1)
+    cfg = DetectorConfig(image_size=(128, 256), fpn_channels=16, fpn_cells=1, head_repeats=2,
+                         pretrained=False)
+    net = EfficientDetNet(cfg)
+    # Non-trivial BN statistics, so folding them is actually exercised.
+    for module in net.modules():
+        if isinstance(module, torch.nn.BatchNorm2d):
+            module.running_mean.uniform_(-1, 1)
+            module.running_var.uniform_(0.5, 2)
+            module.weight.data.uniform_(0.5, 1.5)
+            module.bias.data.uniform_(-0.5, 0.5)
+    net.eval()
+    fused = fuse_for_inference(net)
+    images = torch.randn(1, 3, 128, 256)
+    with torch.no_grad():
+        want, got = net(images), fused(images)
+    torch.testing.assert_close(got.cls_logits, want.cls_logits, atol=1e-4, rtol=1e-4)
+    torch.testing.assert_close(got.box_deltas, want.box_deltas, atol=1e-4, rtol=1e-4)
+    # The original is untouched and BNs are gone from the fused backbone and BiFPN.
+    assert any(isinstance(m, torch.nn.BatchNorm2d) for m in net.backbone.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.backbone.modules())
+    assert not any(isinstance(m, torch.nn.BatchNorm2d) for m in fused.bifpn.modules())

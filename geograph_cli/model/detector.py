@@ -7,16 +7,18 @@ the GeoGraph model can reuse the features, the anchor targets and the kept ancho
 
 from __future__ import annotations
 
+import copy
 import logging
 from pathlib import Path
 from typing import NamedTuple
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .anchors import IGNORED, AnchorLabeler, Anchors, AnchorTargets
-from .backbone import EfficientNet
-from .bifpn import BiFPN
+from .backbone import ConvBnAct, EfficientNet
+from .bifpn import BiFPN, ConvBn1x1, SeparableConvBn
 from .boxes import BoxCoder, clip_boxes
 from .config import INPUT_MULTIPLE, DetectorConfig
 from .heads import SharedHead, prior_logit
@@ -242,3 +244,22 @@ def build_detector(config: DetectorConfig, weights: str | Path | None = None) ->
     else:
         log.info("detector built with a randomly initialised %s backbone", config.backbone.name)
     return model
+
+
+def fuse_for_inference(model: EfficientDetNet) -> EfficientDetNet:
+    """An eval-mode copy with every BatchNorm folded into the conv before it.
+
+    The heads' shared convs get one folded copy per pyramid level (their BNs are per level).
+    Outputs equal the eval-mode model's up to float rounding; not for training.
+    """
+    fused = copy.deepcopy(model).eval()
+    for module in list(fused.modules()):
+        if isinstance(module, SharedHead):
+            module.fuse_levels()
+        elif isinstance(module, (ConvBnAct, ConvBn1x1)):
+            module.conv = fuse_conv_bn_eval(module.conv, module.bn)
+            module.bn = nn.Identity()
+        elif isinstance(module, SeparableConvBn) and isinstance(module.bn, nn.BatchNorm2d):
+            module.pointwise = fuse_conv_bn_eval(module.pointwise, module.bn)
+            module.bn = None
+    return fused

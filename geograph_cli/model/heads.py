@@ -6,6 +6,7 @@ import math
 
 import torch
 from torch import nn
+from torch.nn.utils.fusion import fuse_conv_bn_eval
 
 from .backbone import make_activation
 from .bifpn import SeparableConvBn
@@ -38,12 +39,26 @@ class SharedHead(nn.Module):
         assert self.predict.pointwise.bias is not None
         nn.init.constant_(self.predict.pointwise.bias, prior_bias)
 
+        self.fused: nn.ModuleList | None = None
+
+    def fuse_levels(self) -> None:
+        """Inference only: fold each level's BN into its own copy of the pointwise convs."""
+        self.fused = nn.ModuleList(
+            nn.ModuleList(fuse_conv_bn_eval(conv.pointwise, bns[level])
+                          for conv, bns in zip(self.convs, self.level_bns, strict=True))
+            for level in range(len(self.level_bns[0]) if len(self.level_bns) else 0)
+        )
+
     def forward(self, features: list[torch.Tensor]) -> torch.Tensor:
         batch = features[0].shape[0]
         outputs = []
         for level, x in enumerate(features):
-            for conv, bns in zip(self.convs, self.level_bns, strict=True):
-                x = self.act(bns[level](conv(x)))
+            if self.fused is not None and len(self.convs):
+                for conv, pointwise in zip(self.convs, self.fused[level], strict=True):
+                    x = self.act(pointwise(conv.depthwise(x)))
+            else:
+                for conv, bns in zip(self.convs, self.level_bns, strict=True):
+                    x = self.act(bns[level](conv(x)))
             x = self.predict(x)
             outputs.append(x.permute(0, 2, 3, 1).reshape(batch, -1, self.outputs_per_anchor))
         return torch.cat(outputs, dim=1)
