@@ -31,7 +31,8 @@ def tiny_model(num_classes: int = 1, image_hw: tuple[int, int] = (128, 256)) -> 
     so its positions are the flat-ground projections)."""
     torch.manual_seed(0)
     det = replace(detector_preset("cpu", num_classes=num_classes, image_size=image_hw),
-                  fpn_channels=FEATURES, fpn_cells=1, head_repeats=1, pretrained=False)
+                  fpn_channels=FEATURES, fpn_cells=1, head_repeats=1, pretrained=False,
+                  nms_pre_topk=300, nms_max_detections=8)
     return GeoGraphModel(GeoGraphConfig(detector=det, gnn_hidden=16)).eval()
 
 

@@ -9,6 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
+from map_fixtures import TruthRun, synth_data, tiny_model
 
 from geograph_cli.engine.inference import (
     BatchDetector,
@@ -22,7 +23,6 @@ from geograph_cli.engine.inference import (
 from geograph_cli.engine.mapping import associate_scene, map_frame, scene_detections
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame, haversine_m
-from tests.map_fixtures import TruthRun, synth_data, tiny_model
 
 
 @pytest.fixture(autouse=True)

@@ -160,6 +160,7 @@ class LoadedImage:
     width: int
     height: int
     error: str = ""
+    reason: str = ""
 
 
 class ImageReader(torch.utils.data.Dataset):
@@ -179,7 +180,7 @@ class ImageReader(torch.utils.data.Dataset):
         try:
             tensor, width, height = read_model_input(self.paths[index], self.input_hw)
         except DataError as exc:
-            return LoadedImage(index, None, 0, 0, str(exc))
+            return LoadedImage(index, None, 0, 0, str(exc), exc.reason)
         return LoadedImage(index, tensor, width, height)
 
 
@@ -283,7 +284,7 @@ class DetectChunk:
 
     done: np.ndarray  # (m,) image indices handled (decoded or failed)
     table: DetectionTable
-    failed: list[tuple[int, str]]
+    failed: list[tuple[int, str, str]]  # (image index, reason, one-line message)
 
 
 def detect_images(detector: BatchDetector, images: MapImages, indices: Sequence[int],
@@ -299,14 +300,14 @@ def detect_images(detector: BatchDetector, images: MapImages, indices: Sequence[
     in_hw = detector.config.image_size
     parts: list[DetectionTable] = []
     done: list[int] = []
-    failed: list[tuple[int, str]] = []
+    failed: list[tuple[int, str, str]] = []
     t_wait = time.perf_counter()
     for batch in image_batches(images.paths, indices, in_hw, batch_size, workers):
         t_got = time.perf_counter()
         if timer:
             timer("read", t_got - t_wait)
         good = [b for b in batch if b.tensor is not None]
-        failed.extend((b.index, b.error) for b in batch if b.tensor is None)
+        failed.extend((b.index, b.reason, b.error) for b in batch if b.tensor is None)
         done.extend(b.index for b in batch)
         if good:
             results = detector(torch.stack([b.tensor for b in good]))  # type: ignore[misc]

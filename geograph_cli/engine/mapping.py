@@ -120,7 +120,7 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
             in_scenes = {i for s in dataset_scenes for i in s.image_ids}
             cams = [c for c in cams if c.image_id in in_scenes]
     else:
-        records = read_folder(src)
+        records = read_folder(src.resolve())
         skipped.extend(records.skipped)
         notes.extend(records.notes)
         cams = records.cameras
@@ -207,11 +207,14 @@ class PartialStore:
         return folder / f"{len(list(folder.glob('*.npz'))):05d}.npz"
 
     def save_detections(self, chunk: DetectChunk) -> None:
-        reasons = [r for _, r in chunk.failed]
+        def strings(values: list[str]) -> np.ndarray:
+            return np.array(values, dtype=np.str_) if values else np.zeros(0, "U1")
+
         _atomic_npz(self._next(self.det_dir), {
             "done": chunk.done,
-            "failed_index": np.array([i for i, _ in chunk.failed], np.int64),
-            "failed_reason": np.array(reasons, dtype=np.str_) if reasons else np.zeros(0, "U1"),
+            "failed_index": np.array([f[0] for f in chunk.failed], np.int64),
+            "failed_reason": strings([f[1] for f in chunk.failed]),
+            "failed_message": strings([f[2] for f in chunk.failed]),
             **chunk.table.to_arrays()})
 
     def load_detections(self) -> list[DetectChunk]:
@@ -219,7 +222,7 @@ class PartialStore:
         for path in sorted(self.det_dir.glob("*.npz")):
             with np.load(path) as z:
                 failed = list(zip(z["failed_index"].tolist(), z["failed_reason"].tolist(),
-                                  strict=True))
+                                  z["failed_message"].tolist(), strict=True))
                 chunks.append(DetectChunk(z["done"], DetectionTable.from_arrays(z), failed))
         return chunks
 
@@ -350,25 +353,19 @@ def run_detection_stage(detect: Callable[[Sequence[int]], Any], store: PartialSt
         for chunk in detect(todo):
             store.save_detections(chunk)
             chunks.append(chunk)
-            for _, reason in chunk.failed:
-                issue(reason)
+            for _, _, message in chunk.failed:
+                issue(message)
     ok = np.ones(num_images, dtype=bool)
     for c in chunks:
-        for index, reason in c.failed:
+        for index, reason, _ in c.failed:
             ok[index] = False
-            stats.skipped[_skip_reason(_strip_path(reason))] += 1
+            stats.skipped[reason] += 1
     table = DetectionTable.concat([c.table for c in chunks], feature_dim)
     order = np.argsort(table.image, kind="stable")
     table = DetectionTable(*(getattr(table, f)[order] for f in
                              ("image", "boxes_model", "boxes_image", "score", "label",
                               "features")))
     return table, ok
-
-
-def _strip_path(message: str) -> str:
-    """'path: reason: ...' or 'path: message' -> the message without its path."""
-    parts = message.split(": ", 1)
-    return parts[1] if len(parts) == 2 and ("/" in parts[0] or "\\" in parts[0]) else message
 
 
 def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
