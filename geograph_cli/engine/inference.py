@@ -10,7 +10,6 @@ flat-ground position, bearing and camera position in the map's metric frame.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -454,7 +453,3 @@ def set_cpu_threads(threads: int | None = None) -> None:
 
     count = threads or os.cpu_count() or 1
     torch.set_num_threads(max(1, count))
-
-
-def is_finite_heading(value: float) -> bool:
-    return math.isfinite(value)
