@@ -47,6 +47,7 @@ def test_dashcam_kind_and_fov(cli, tmp_path: Path) -> None:
     (("--kind", "fisheye"), "--kind"),
     (("--quality", "0"), "--quality"),
     (("--fov", "180"), "--fov"),
+    (("--max-range", "0"), "--max-range"),
 ])
 def test_bad_arguments_exit_2_with_one_line_naming_the_option(cli, tmp_path: Path,
                                                               args: tuple[str, ...],

@@ -67,6 +67,9 @@ def synth(
     origin: str = typer.Option("34.1478,-118.1445", "--origin",
                                help="LAT,LON of the city centre (default Pasadena)."),
     quality: int = typer.Option(92, "--quality", help="JPEG quality, 1-100."),
+    max_range: float = typer.Option(70.0, "--max-range",
+                                    help="Objects farther than this from a camera (metres) are "
+                                         "not drawn in its view."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty OUT."),
 ) -> None:
     """Write a synthetic city: images from true poses, annotations with noisy poses, truth."""
@@ -92,6 +95,7 @@ def synth(
                          f"(got {val_fraction + test_fraction:g})")
     if not 1 <= quality <= 100:
         raise UsageError(f"--quality must lie between 1 and 100 (got {quality})")
+    validate.positive("--max-range", max_range)
     lat_lon = parse_origin(origin)
     if not overwrite:
         validate.output_dir(out, overwrite=False)
@@ -101,7 +105,8 @@ def synth(
                          seed=seed, gps_noise_m=gps_noise, heading_noise_deg=heading_noise,
                          tree_density=density, sign_density=sign_density,
                          distractor_fraction=distractors, val_fraction=val_fraction,
-                         test_fraction=test_fraction, origin=lat_lon, jpeg_quality=quality)
+                         test_fraction=test_fraction, origin=lat_lon, jpeg_quality=quality,
+                         max_range_m=max_range)
     columns = (TextColumn("synth"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     with Progress(*columns, console=stderr, transient=True,
                   disable=not stderr.is_terminal) as bar:
