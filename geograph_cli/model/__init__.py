@@ -3,7 +3,8 @@
 Public API: ``DetectorConfig`` / ``detector_preset`` (config.py), ``EfficientDetNet`` and its
 ``DetectorOutput``, ``DetectionLoss`` (anchor labelling + focal/box loss), ``DetectionDecoder``
 / ``decode_detections`` -> ``Detections`` (detector.py), ``Anchors`` / ``AnchorLabeler``
-(anchors.py), ``nms`` / ``batched_nms`` (nms.py), ``build_detector`` (with ImageNet
+(anchors.py), ``batched_nms`` (nms.py; the ``nms`` submodule is
+not shadowed by its function), ``build_detector`` (with ImageNet
 weights) and ``load_pretrained_backbone`` (pretrained.py).
 """
 
@@ -21,7 +22,7 @@ from .detector import (
     decode_detections,
 )
 from .losses import sigmoid_focal_loss
-from .nms import batched_nms, nms
+from .nms import batched_nms
 from .pretrained import load_pretrained_backbone
 
 __all__ = [
@@ -29,6 +30,6 @@ __all__ = [
     "BoxCoder", "DetectionDecoder", "DetectionLoss", "Detections", "DetectorConfig",
     "DetectorOutput", "EfficientDetNet", "LossOutput", "batched_nms", "box_iou",
     "build_detector", "clip_boxes",
-    "decode_detections", "detector_preset", "load_pretrained_backbone", "nms",
+    "decode_detections", "detector_preset", "load_pretrained_backbone",
     "sigmoid_focal_loss",
 ]
