@@ -12,7 +12,9 @@ import pytest
 import shapely
 
 from geograph_cli.data.index import PreparedDataset
+from geograph_cli.engine.checkpoint import LAST_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from geograph_cli.engine.evaluate import truth_objects
+from geograph_cli.engine.tasks import build_task
 from geograph_cli.export import objects_layer, write_layers
 from geograph_cli.geometry import LocalFrame
 
@@ -37,8 +39,12 @@ def tiny(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Path]:
     _run("prepare", root / "world", "--out", root / "data")
     _run("train", "--data", root / "data", "--out", root / "run", "--max-steps", "2",
          "--seed", "1", *TINY)
-    _run("train", "--stage", "detector", "--data", root / "data", "--out", root / "det",
-         "--max-steps", "1", *TINY)
+    # A detector-only checkpoint, built rather than trained (its weights do not matter).
+    joint = load_checkpoint(root / "run" / LAST_NAME)
+    det_cfg = joint.model_config["detector"]
+    task = build_task("detector", det_cfg, joint.classes, load_weights=False)
+    save_checkpoint(root / "det" / LAST_NAME, Checkpoint(
+        "detector", det_cfg, task.model.state_dict(), classes=joint.classes))
     return {"root": root, "data": root / "data", "run": root / "run", "det": root / "det"}
 
 
@@ -181,3 +187,22 @@ def test_existing_json_needs_overwrite(cli, tiny, tmp_path) -> None:
     assert (tmp_path / "e.json").read_text() == "mine"
     res = cli(*base, "--overwrite")
     assert res.code == 0 and "haversine" in json.loads((tmp_path / "e.json").read_text())
+
+
+def test_shared_images_count_once_for_detection_map(tiny) -> None:
+    from dataclasses import replace
+
+    from geograph_cli.engine.evaluate import evaluate_model, load_geograph_model
+
+    dataset = PreparedDataset.open(tiny["data"])
+    test_scenes = dataset.scenes_in("test")
+    # Every test scene twice: scene-level figures double, image-level ones do not.
+    doubled = replace(dataset, scenes=list(dataset.scenes) + test_scenes)
+    ev = evaluate_model(load_geograph_model(tiny["run"]), doubled, "test", views=3,
+                        score_thr=0.0, geometry=True)
+    n_images = len({i for s in test_scenes for i in s.image_ids[:3]})
+    ours = ev.evaluators["ours"]
+    assert len(ours.predictions) == n_images == len(ours.truths)
+    assert ev.n_scenes == 2 * len(test_scenes) and ev.n_views == 2 * n_images
+    assert len(ours.edges) == len(ev.evaluators["geometry"].edges)
+    assert ev.evaluators["geometry"].predictions is ours.predictions

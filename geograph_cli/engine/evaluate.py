@@ -15,7 +15,7 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
@@ -394,7 +394,6 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
 
     from geograph_cli.engine.baselines import geometry_association
     from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
-    from geograph_cli.engine.tasks import add_detections
     from geograph_cli.model.detector import DetectionDecoder
     from geograph_cli.model.geograph import infer_scenes, scene_views
 
@@ -414,13 +413,15 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
     evaluators = {n: SceneEvaluator(cfg.detector.num_classes, loaded.classes,
                                     cfg.edge_threshold) for n in names}
     decoder = DetectionDecoder(cfg.detector)
+    seen_images: set[str] = set()
     done = n_views = 0
     device = next(model.parameters()).device
     with torch.no_grad():
         for batch in loader:
             batch = batch.to(device)
             n_views += batch.num_views
-            add_detections(evaluators["ours"], batch, decoder(model.detector(batch.images)))
+            _add_unseen_detections(evaluators["ours"], batch,
+                                   decoder(model.detector(batch.images)), seen_images)
             results = infer_scenes(model, batch, score_thr=score_thr, cluster=cluster)
             for scene_views_, r in zip(scene_views(batch), results, strict=True):
                 evaluators["ours"].add_association(
@@ -439,3 +440,24 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
         evaluators["geometry"].predictions = evaluators["ours"].predictions
         evaluators["geometry"].truths = evaluators["ours"].truths
     return ModelEvaluation(evaluators, len(scenes), n_views, views)
+
+
+def _add_unseen_detections(evaluator: SceneEvaluator, batch: SceneBatch, detections: list[Any],
+                           seen_images: set[str]) -> None:
+    """Detections of the batch's views whose image was not scored yet: overlapping scenes
+    share images, and detection mAP counts each image once."""
+    import torch
+
+    views = []
+    for v, image_id in enumerate(batch.image_ids):  # a batch may hold an image twice too
+        if image_id not in seen_images:
+            seen_images.add(image_id)
+            views.append(v)
+    if not views:
+        return
+    view_of_det = np.concatenate([np.full(len(detections[v].scores), v) for v in views])
+    evaluator.add_detections(
+        batch, views, view_of_det,
+        torch.cat([detections[v].boxes for v in views]).cpu().numpy().reshape(-1, 4),
+        torch.cat([detections[v].scores for v in views]).cpu().numpy(),
+        torch.cat([detections[v].labels for v in views]).cpu().numpy())

@@ -285,7 +285,8 @@ def write_png(path: Path, image: np.ndarray) -> Path:
 def error_histogram(errors_m: Mapping[str, np.ndarray], path: Path,
                     title: str = "Geo-localisation error of matched objects",
                     bin_m: float | None = None) -> Path:
-    """Histogram of errors (metres) per label, bars side by side in each bin."""
+    """Histogram of errors (metres) per label, bars side by side in each bin; errors above
+    the 99th percentile fall into the last bin."""
     series = {k: np.asarray(v, dtype=float)[np.isfinite(v)] for k, v in errors_m.items()}
     everything = np.concatenate([v for v in series.values()] + [np.zeros(0)])
     top = float(np.percentile(everything, 99)) if len(everything) else 1.0
@@ -308,7 +309,10 @@ def error_histogram(errors_m: Mapping[str, np.ndarray], path: Path,
         fig.bars(lo, width / k, c, colour, None)
         fig.add_legend(text, colour)
         if len(v):
-            fig.vline(float(np.median(v)), colour, None)
+            # A darker shade of the series colour, so the line shows over its own bars.
+            fig.vline(float(np.median(v)), tuple(int(c * 0.45) for c in colour), None)
+    if any(len(v) for v in series.values()):
+        fig.add_legend("median (vertical line)", (60, 60, 60), "line")
     return fig.save(path)
 
 

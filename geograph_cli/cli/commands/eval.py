@@ -82,6 +82,11 @@ def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
                       _fmt(row["edge_f1"]), _fmt(row["geo_mae_m"], 2),
                       _fmt(row["geo_median_m"], 2), _fmt(row["geo_p90_m"], 2),
                       str(int(row["geo_matched"])))
+    if "geometry" in methods:
+        table.caption = ("geometry only: GeoGraph's detections clustered by their bearings and "
+                         "flat-ground ranges (no appearance); edge score 0.5 + 0.5q inside a "
+                         "cluster, 0.49q outside, q = exp(-d^2 / 2(5 m)^2) of the detections' "
+                         "ground points")
     return table
 
 
@@ -288,7 +293,7 @@ def eval_command(
                                              baselines, appearance_model, scenes_per_batch)
         print_table(methods_table(summaries, views, f"{model} on split {split}"))
         ours = summaries["ours"]
-        if isinstance(ours, dict) and len(classes) > 1:
+        if isinstance(ours, dict):
             print_table(class_table(ours, classes))
         payload["model"] = {"run": str(model), "data": str(data), "views": views,
                             "score_thr": score_thr, "cluster": cluster,
