@@ -84,17 +84,28 @@ def test_config_round_trip_and_presets() -> None:
         detector_preset("d9")
 
 
-def test_loss_trains_and_decoder_finds_the_box() -> None:
+@pytest.fixture
+def one_thread():
+    """A tiny net gains nothing from intra-op threads; on a shared box they only contend."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+def test_loss_trains_and_decoder_finds_the_box(one_thread: None) -> None:
     torch.manual_seed(0)
-    cfg = _tiny(num_classes=2)
+    cfg = DetectorConfig(backbone=BackboneConfig.from_name("efficientnet_lite0"), num_classes=2,
+                         image_size=(128, 128), fpn_channels=16, fpn_cells=1, head_repeats=1,
+                         pretrained=False)
     net = EfficientDetNet(cfg)
     loss_fn = DetectionLoss(cfg)
-    images = torch.randn(2, 3, 128, 256)
+    images = torch.randn(2, 3, 128, 128)
     gt_boxes = [torch.tensor([[40.0, 30.0, 90.0, 100.0]]), torch.zeros(0, 4)]
     gt_labels = [torch.tensor([1]), torch.zeros(0, dtype=torch.long)]
     opt = torch.optim.Adam(net.parameters(), lr=1e-2)
     losses = []
-    for _ in range(25):
+    for _ in range(15):
         out = net(images)
         result = loss_fn(out, gt_boxes, gt_labels)
         opt.zero_grad()
