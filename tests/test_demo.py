@@ -39,6 +39,8 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
     for name in pngs:
         assert cv2.imread(str(out / "plots" / name)) is not None, name
         assert name in res.stdout
+    # Two steps teach a tiny model nothing: the demo says so instead of failing.
+    assert "give it more time (--minutes)" in res.stderr
     # Nothing half-written is left behind.
     assert not list(out.rglob("*.tmp")) and not list(out.glob("*.partial"))
 

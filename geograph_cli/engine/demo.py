@@ -41,16 +41,19 @@ class DemoConfig:
     width: int = 512
     height: int = 256
     seed: int = 7
-    image_size: tuple[int, int] = (512, 256)
+    # Trees in a 512x256 panorama stay 15-100 px tall at half that size, and a step at
+    # 256x128 costs about a quarter of one at 512x256.
+    image_size: tuple[int, int] = (256, 128)
     fpn_channels: int = 32
     fpn_cells: int = 2
     head_repeats: int = 2
     gnn_hidden: int = 64
     pretrained: bool = True
-    minutes: float = 6.0
+    minutes: float = 7.0
     max_steps: int | None = None
     epochs: int = 1000
-    scenes_per_batch: int = 2
+    # One scene (4 views) per step: twice the updates in the same time on the CPU.
+    scenes_per_batch: int = 1
     lr: float = 1e-3
     val_fraction: float = 0.15
     test_fraction: float = 0.25

@@ -16,7 +16,7 @@ from geograph_cli.cli.commands.eval import (
     write_json,
 )
 from geograph_cli.cli.commands.train import parse_size
-from geograph_cli.cli.console import info
+from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.validate import output_dir, positive
 from geograph_cli.errors import UsageError
 
@@ -37,12 +37,13 @@ def artefacts_table(paths: dict[str, Path], seconds: dict[str, float]) -> Table:
 def demo(
     out: Path = typer.Option(Path("geograph-demo"), "--out", help="Folder for every artefact."),
     minutes: float = typer.Option(None, "--minutes",
-                                  help="Training wall time in minutes (default 6: the whole "
-                                       "demo then takes about 8 minutes on 2 CPU cores)."),
+                                  help="Training wall time in minutes (default 7; the "
+                                       "other stages add about a minute on 2 CPU cores)."),
     cameras: int = typer.Option(None, "--cameras", help="Panoramas in the city (default 64)."),
     image_size: str = typer.Option(None, "--image-size",
                                    help="Panorama and model input WIDTHxHEIGHT, multiples of "
-                                        "128 (default 512x256)."),
+                                        "128 (default: 512x256 panoramas, 256x128 model "
+                                        "input)."),
     max_steps: int = typer.Option(None, "--max-steps", help="Also stop after this many steps."),
     seed: int = typer.Option(7, "--seed", help="City and training seed."),
     tiny: bool = typer.Option(False, "--tiny", help="A tiny model (smoke tests)."),
@@ -88,10 +89,14 @@ def demo(
     if result.map_eval is not None:
         print_table(map_table(result.map_eval, f"map {result.paths['map'].name} vs the truth"))
     print_table(artefacts_table(paths, result.seconds))
+    ours = result.summaries["ours"]
+    if isinstance(ours, dict) and not ours["geo_matched"] > 0:
+        warn(f"after {result.train['steps']} training steps the model keeps no detection "
+             "above the score threshold yet: give it more time (--minutes)")
 
 
 def register(app: typer.Typer) -> None:
     app.command(
         "demo", help=demo.__doc__,
-        epilog="Example: geograph demo --out demo/ --minutes 6",
+        epilog="Example: geograph demo --out demo/ --minutes 7",
     )(demo)
