@@ -54,18 +54,21 @@ def our_model() -> tuple[EfficientDetNet, object]:
     return EfficientDetNet(config), config
 
 
+CLOCK: Callable[[], float] = time.perf_counter
+
+
 def interleaved_median_ms(fns: dict[str, Callable[[], object]], runs: int,
                           warmup: int) -> dict[str, float]:
-    """Median wall time (ms) of each callable, run round-robin so load spikes hit all."""
+    """Median time (ms, CLOCK) of each callable, run round-robin so load spikes hit all."""
     for _ in range(warmup):
         for fn in fns.values():
             fn()
     times: dict[str, list[float]] = {name: [] for name in fns}
     for _ in range(runs):
         for name, fn in fns.items():
-            start = time.perf_counter()
+            start = CLOCK()
             fn()
-            times[name].append((time.perf_counter() - start) * 1000.0)
+            times[name].append((CLOCK() - start) * 1000.0)
     return {name: statistics.median(t) for name, t in times.items()}
 
 
@@ -87,7 +90,8 @@ def gt_boxes() -> torch.Tensor:
     return torch.tensor([[100.0, 120.0, 180.0, 400.0], [600.0, 200.0, 660.0, 330.0]])
 
 
-def latency(runs: int, warmup: int) -> dict[str, dict[str, float]]:
+def latency(runs: int, warmup: int, train: bool = True,
+            infer: bool = True) -> dict[str, dict[str, float]]:
     torch.manual_seed(0)
     images = torch.randn(1, 3, HEIGHT, WIDTH)
     ours, config = our_model()
@@ -119,11 +123,13 @@ def latency(runs: int, warmup: int) -> dict[str, dict[str, float]]:
         parts["forward_decode"]["effdet"] = lambda: theirs(images)
         parts["decode_nms"]["effdet"] = effdet_decode(theirs, net(images), images.shape[0])
         out: dict[str, dict[str, float]] = {"ours": {}, "ours_fused": {}, "effdet": {}}
-        for part, fns in parts.items():
+        for part, fns in parts.items() if infer else ():
             for name, ms in interleaved_median_ms(fns, runs, warmup).items():
                 out[name][part] = ms
             print(f"  {part}: " + ", ".join(f"{n} {out[n][part]:.1f} ms" for n in fns),
                   file=sys.stderr, flush=True)
+    if not train:
+        return out
     # Training step: forward, loss against two boxes, backward, SGD step.
     ours.train()
     loss_fn = DetectionLoss(config)
@@ -219,15 +225,25 @@ def main() -> None:
     parser.add_argument("--warmup", type=int, default=3)
     parser.add_argument("--threads", type=int, default=2)
     parser.add_argument("--memory-child", nargs=2, metavar=("MODEL", "MODE"))
+    parser.add_argument("--cpu-time", action="store_true",
+                        help="time with the process CPU clock (robust on a loaded machine; "
+                             "use with --threads 1) instead of wall time")
+    parser.add_argument("--skip-train", action="store_true", help="inference timings only")
+    parser.add_argument("--skip-infer", action="store_true", help="training-step timing only")
+    parser.add_argument("--skip-memory", action="store_true", help="no memory children")
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
+    global CLOCK
+    CLOCK = time.process_time if args.cpu_time else time.perf_counter
     if args.memory_child:
         memory_child(*args.memory_child)
         return
-    times = latency(args.runs, args.warmup)
-    mem = memory(args.threads)
-    print(f"input {WIDTH}x{HEIGHT} (WxH), batch 1, {args.threads} threads, median of "
-          f"{args.runs} after {args.warmup} warm-up; torch {torch.__version__}")
+    times = latency(args.runs, args.warmup, train=not args.skip_train,
+                    infer=not args.skip_infer)
+    mem = None if args.skip_memory else memory(args.threads)
+    clock = "process CPU" if args.cpu_time else "wall"
+    print(f"input {WIDTH}x{HEIGHT} (WxH), batch 1, {args.threads} threads, {clock} time, "
+          f"median of {args.runs} after {args.warmup} warm-up; torch {torch.__version__}")
     print(f"{'ms':<16}{'ours':>10}{'ours fused':>12}{'effdet':>10}{'effdet/ours':>13}")
     for part in ("backbone", "bifpn", "heads", "forward", "decode_nms", "forward_decode",
                  "train_step"):
@@ -236,7 +252,7 @@ def main() -> None:
         theirs = times["effdet"].get(part, float("nan"))
         best = min(ours, fused) if part != "train_step" else ours
         print(f"{part:<16}{ours:>10.1f}{fused:>12.1f}{theirs:>10.1f}{theirs / best:>13.2f}")
-    for key in ("infer_peak_mib", "train_peak_mib"):
+    for key in ("infer_peak_mib", "train_peak_mib") if mem else ():
         ours, theirs = mem["ours"][key], mem["effdet"][key]
         print(f"{key:<16}{ours:>10.0f}{'':>12}{theirs:>10.0f}{theirs / ours:>13.2f}")
     print(json.dumps({"latency_ms": times, "memory_mib": mem}))

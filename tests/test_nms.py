@@ -12,12 +12,13 @@ from geograph_cli.model.nms import batched_nms, nms
 def _reference(boxes: torch.Tensor, scores: torch.Tensor, labels: torch.Tensor | None,
                thr: float) -> list[int]:
     order = sorted(range(len(scores)), key=lambda i: (-float(scores[i]), i))
+    iou = box_iou(boxes, boxes).tolist()
     kept: list[int] = []
     for i in order:
         ok = True
         for j in kept:
             same = labels is None or int(labels[i]) == int(labels[j])
-            if same and float(box_iou(boxes[i:i + 1], boxes[j:j + 1])) > thr:
+            if same and iou[i][j] > thr:
                 ok = False
                 break
         if ok:
