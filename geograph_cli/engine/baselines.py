@@ -28,8 +28,12 @@ from geograph_cli.engine.bearings import NO_OBJECT, BearingParams, map_bearings_
 from geograph_cli.geometry import box_ground_point, camera_from_dict, pixel_to_local
 
 # Synthetic and Street View poses are off by about 2 m and 2 degrees: a wider bearing
-# sigma than the mapper's default, and the GPS error in the uncertainty.
-GEOMETRY_PARAMS = BearingParams(bearing_sigma_deg=2.0, camera_sigma_m=2.0, single_view=True)
+# sigma than the mapper's default, and the GPS error in the uncertainty. The depth
+# tolerance (20 % + 2 m of the flat-ground range) was chosen on the synthetic train split
+# with ground-truth boxes: re-ID mAP 0.08 at the mapper's 50 %, 0.56 at 20 %, 0.69 at 15 %;
+# 20 % leaves room for real, not quite flat, streets.
+GEOMETRY_PARAMS = BearingParams(bearing_sigma_deg=3.0, camera_sigma_m=2.0, depth_rel_tol=0.2,
+                                single_view=True)
 SAME_OBJECT_FLOOR = 0.5
 OTHER_OBJECT_CEILING = 0.49
 
