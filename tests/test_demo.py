@@ -18,7 +18,7 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
     res = cli("demo", "--out", out, *TINY_DEMO)
     assert res.code == 0, res.stderr
     # The stages, in order, on stderr; data tables on stdout.
-    for stage in ("synthesising", "training on", "trained 2 steps", "mapped"):
+    for stage in ("synthesising", "training on", "recalibrated", "trained 2 steps", "mapped"):
         assert stage in res.stderr, stage
     for text in ("geometry only", "appearance only", "GeoGraph (ours)", "not given",
                  "map map.gpkg vs the truth", "artefacts", "eval.json"):
@@ -39,8 +39,7 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
     for name in pngs:
         assert cv2.imread(str(out / "plots" / name)) is not None, name
         assert name in res.stdout
-    # Two steps teach a tiny model nothing: the demo says so instead of failing.
-    assert "give it more time (--minutes)" in res.stderr
+    assert "recalibrated BatchNorm statistics" in res.stderr
     # Nothing half-written is left behind.
     assert not list(out.rglob("*.tmp")) and not list(out.glob("*.partial"))
 
@@ -58,3 +57,29 @@ def test_demo_refuses_a_busy_folder_and_bad_options(cli, tmp_path) -> None:
         assert res.code == 2 and message in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "new").exists()
+
+
+def test_batchnorm_recalibration_averages_the_scenes() -> None:
+    import numpy as np
+    import torch
+    from test_baselines import street
+
+    from geograph_cli.engine.demo import recalibrate_batchnorm
+    from geograph_cli.engine.samples import ViewSample, collate_scenes
+
+    batch, *_ = street()
+    bn = torch.nn.BatchNorm2d(3, momentum=0.01)
+    model = torch.nn.Sequential(bn)
+    rng = np.random.default_rng(0)
+    scenes = []
+    for level in rng.uniform(0, 1, 4):  # four one-view scenes of different brightness
+        image = np.full((8, 16, 3), level, dtype=np.float32)
+        scenes.append([ViewSample("x", image, np.zeros((0, 4), np.float32), np.zeros(0, np.int64),
+                                  np.zeros(0, np.int64), np.zeros(0, bool), np.zeros((0, 2)),
+                                  34.0, -118.0, 0.0, 3.0, batch.cameras[0])])
+    model.eval()
+    used = recalibrate_batchnorm(model, scenes, max_scenes=4, scenes_per_batch=2)
+    assert used == 4 and bn.momentum == 0.01 and not model.training
+    images = torch.cat([collate_scenes([s]).images for s in scenes])
+    # A plain average of the two batch means equals the mean over all four images.
+    assert torch.allclose(bn.running_mean, images.mean(dim=(0, 2, 3)), atol=1e-5)

@@ -22,7 +22,11 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import torch
+
+from geograph_cli.engine.checkpoint import BEST_NAME, LAST_NAME, save_checkpoint
 from geograph_cli.engine.evaluate import MapEvaluation, ModelEvaluation
+from geograph_cli.engine.samples import SceneDataset
 
 Log = Callable[[str], None]
 
@@ -58,6 +62,7 @@ class DemoConfig:
     val_fraction: float = 0.15
     test_fraction: float = 0.25
     workers: int = 0
+    bn_recalibration_scenes: int = 20
 
 
 @dataclass
@@ -99,12 +104,44 @@ def make_city(out: Path, cfg: DemoConfig) -> tuple[Path, Path]:
     return world, data
 
 
+def recalibrate_batchnorm(model: torch.nn.Module, scenes: SceneDataset, max_scenes: int,
+                          scenes_per_batch: int = 2) -> int:
+    """Re-estimate every BatchNorm's running mean and variance as a plain average over up to
+    max_scenes scenes (forward passes in train mode, no gradients); returns scenes used.
+
+    With the TensorFlow momentum (0.01) the running statistics of the freshly initialised
+    BiFPN and heads need many hundred steps to settle; after a few minutes of training they
+    are still near their initial values and the model in eval mode scores every anchor at the
+    class prior. Recomputing them from the final weights ("precise BN") fixes that.
+    """
+    from geograph_cli.engine.samples import collate_scenes
+
+    norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
+    momenta = [m.momentum for m in norms]
+    for m in norms:
+        m.reset_running_stats()
+        m.momentum = None  # cumulative average over the batches below
+    was_training = model.training
+    used = min(max_scenes, len(scenes))
+    model.train()
+    try:
+        with torch.no_grad():
+            for start in range(0, used, scenes_per_batch):
+                batch = collate_scenes([scenes[i] for i in range(start, min(used, start +
+                                                                          scenes_per_batch))])
+                model(batch.images)
+    finally:
+        for m, momentum in zip(norms, momenta, strict=True):
+            m.momentum = momentum
+        model.train(was_training)
+    return used
+
+
 def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, Any]:
     """Train GeoGraph end to end on the train split for cfg.minutes -> the train summary."""
-    import torch
 
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.samples import AugmentConfig, SceneDataset
+    from geograph_cli.engine.samples import AugmentConfig
     from geograph_cli.engine.tasks import GeoGraphTask
     from geograph_cli.engine.train import TrainConfig, Trainer, seed_everything
     from geograph_cli.model.config import detector_preset
@@ -138,13 +175,19 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
         {"model_kind": task.model_kind, "model": task.model_config(),
          "train": train_cfg.to_dict(), "classes": dataset.classes, "data": str(data)}, indent=2))
     result = trainer.fit()
+    scenes = recalibrate_batchnorm(task.model, scenes("train", AugmentConfig.off()),
+                                   cfg.bn_recalibration_scenes)
+    log(f"recalibrated BatchNorm statistics on {scenes} training scenes")
+    # The demo maps and scores the final weights, with their recalibrated statistics.
+    ckpt = trainer.checkpoint(result.metrics)
+    save_checkpoint(run / LAST_NAME, ckpt)
+    save_checkpoint(run / BEST_NAME, ckpt)
     return {"epochs": result.epochs, "steps": result.steps, "seconds": round(result.seconds, 1),
             "last": result.metrics, "best": result.best}
 
 
 def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
     """Map the test split's images with the trained model -> the GeoPackage (H7's engine)."""
-    import torch
 
     from geograph_cli.engine import inference as inf
     from geograph_cli.engine import mapping as mp
