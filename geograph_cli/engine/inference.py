@@ -26,13 +26,9 @@ from geograph_cli.engine.samples import read_image_rgb, scaled_camera, to_tensor
 from geograph_cli.errors import DataError, RunError
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.model.detector import DetectionDecoder, fuse_for_inference
-from geograph_cli.model.geograph import GeoGraphModel, NodeGeometry, node_geometry
+from geograph_cli.model.geograph import GeoGraphModel, node_geometry, node_inputs_from_features
 from geograph_cli.model.geonet import refine_positions
 from geograph_cli.model.graph import flatten_pyramid, gather_node_features
-from geograph_cli.model.metadata import node_metadata, scene_centres
-
-GEOGRAPH_KIND = "geograph"
-
 
 # ----------------------------------------------------------------------------- model
 
@@ -50,7 +46,7 @@ def load_map_model(source: Path, device: torch.device) -> LoadedModel:
 
     A detector-only checkpoint is refused: mapping needs the GNN and the geo net.
     """
-    from geograph_cli.engine.tasks import build_task
+    from geograph_cli.engine.tasks import GEOGRAPH_KIND, build_task
 
     path = resolve_checkpoint(Path(source))
     ckpt = load_checkpoint(path)
@@ -72,17 +68,6 @@ def load_map_model(source: Path, device: torch.device) -> LoadedModel:
         raise RunError(f"{path}: {len(classes)} class names for "
                        f"{model.config.detector.num_classes} model classes")
     return LoadedModel(model.to(device).eval(), classes, path)
-
-
-def pick_map_device(name: str) -> torch.device:
-    """'auto' -> cuda when present else cpu; 'cpu'; 'cuda' (RunError when there is none)."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda" and not torch.cuda.is_available():
-        raise RunError("--device cuda: no CUDA device is available")
-    if name not in ("cpu", "cuda"):
-        raise RunError(f"--device {name}: expected auto, cpu or cuda")
-    return torch.device(name)
 
 
 # ----------------------------------------------------------------------------- images
@@ -355,22 +340,6 @@ def cached_scene_batch(images: MapImages, view_image: np.ndarray, view_scene: np
         scene_origin=torch.tensor([[frame.lat0, frame.lon0]] * num_scenes, dtype=torch.float64),
         image_ids=[images.ids[i] for i in view_image],
     )
-
-
-def node_inputs_from_features(model: GeoGraphModel, batch: SceneBatch, feats: torch.Tensor,
-                              view: torch.Tensor, geometry: NodeGeometry) -> torch.Tensor:
-    """Node inputs (n, node_dim) = cached feature (n, C) || metadata || box / size.
-
-    The same as model.geograph.node_inputs after its gather_node_features step
-    (node_inputs could call this with the gathered features so the logic lives once).
-    """
-    cfg = model.config
-    feats = feats.to(geometry.boxes.dtype)
-    centres = scene_centres(batch.cam_local, batch.view_scene, batch.num_scenes)
-    cam_offset = geometry.cam_local - centres[batch.view_scene[view]]
-    meta = node_metadata(cfg.metadata, cam_offset, batch.cam_heading_deg[view],
-                         geometry.ground, cfg.metric_scale_m)
-    return torch.cat([feats, meta.to(feats.dtype), geometry.boxes_norm.to(feats.dtype)], dim=1)
 
 
 EdgeScorer = Callable[[list[np.ndarray]], list[np.ndarray]]

@@ -1,1 +1,2 @@
-"""Evaluation metrics: detection mAP, re-identification mAP, geo-localisation error and map P/R/F1."""
+"""Metrics: detection AP, re-identification mAP and edge F1, map precision/recall and
+geo-localisation error."""

@@ -183,9 +183,10 @@ def map_command(
 
     from geograph_cli.engine import inference as inf
     from geograph_cli.engine import mapping as mp
+    from geograph_cli.engine.train import DistributedContext, pick_device
     from geograph_cli.export.vector import write_layers
 
-    dev = inf.pick_map_device(device)
+    dev = pick_device(device, DistributedContext())
     loaded = inf.load_map_model(model, dev)  # checkpoint problems stop here, before any work
     cfg = loaded.model.config
     keep_labels = mp.check_classes(class_names, loaded.classes)
