@@ -57,7 +57,25 @@ class _DetectorLossModule(nn.Module):
         return {"det_cls": out.cls_loss, "det_box": out.box_loss, "total": out.total}
 
 
-class DetectorTask:
+class _Task:
+    """What both stages share: the model, its config as data, the loss module."""
+
+    config: DetectorConfig | GeoGraphConfig
+    _model: nn.Module
+    _loss: nn.Module
+
+    @property
+    def model(self) -> nn.Module:
+        return self._model
+
+    def model_config(self) -> dict[str, Any]:
+        return self.config.to_dict()
+
+    def loss_module(self) -> nn.Module:
+        return self._loss
+
+
+class DetectorTask(_Task):
     """Stage 'detector': EfficientDet alone, validated by detection mAP@0.5."""
 
     model_kind = DETECTOR_KIND
@@ -71,16 +89,6 @@ class DetectorTask:
         if load_weights:
             load_backbone_weights(self._model, config, weights)
         self._loss = _DetectorLossModule(self._model, config)
-
-    @property
-    def model(self) -> nn.Module:
-        return self._model
-
-    def model_config(self) -> dict[str, Any]:
-        return self.config.to_dict()
-
-    def loss_module(self) -> nn.Module:
-        return self._loss
 
     def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
         decoder = DetectionDecoder(self.config)
@@ -102,7 +110,7 @@ class _GeoGraphLossModule(nn.Module):
         return geograph_losses(self.model, batch, self.generator)
 
 
-class GeoGraphTask:
+class GeoGraphTask(_Task):
     """Stage 'all': detector + GNN + geo net end to end.
 
     Validated by detection mAP, re-ID mAP and geo error; the best checkpoint maximises
@@ -120,16 +128,6 @@ class GeoGraphTask:
         if load_weights:
             load_backbone_weights(self._model.detector, config.detector, weights)
         self._loss = _GeoGraphLossModule(self._model, seed)
-
-    @property
-    def model(self) -> nn.Module:
-        return self._model
-
-    def model_config(self) -> dict[str, Any]:
-        return self.config.to_dict()
-
-    def loss_module(self) -> nn.Module:
-        return self._loss
 
     def init_detector(self, ckpt: Checkpoint, source: str) -> None:
         """Start from a detector-only run's weights (same detector config required)."""
