@@ -38,7 +38,7 @@ def demo(
     out: Path = typer.Option(Path("geograph-demo"), "--out", help="Folder for every artefact."),
     minutes: float = typer.Option(None, "--minutes",
                                   help="Training wall time in minutes (default 7; the "
-                                       "other stages add about a minute on 2 CPU cores)."),
+                                       "other stages add about 2 minutes on 2 CPU cores)."),
     cameras: int = typer.Option(None, "--cameras", help="Panoramas in the city (default 64)."),
     image_size: str = typer.Option(None, "--image-size",
                                    help="Panorama and model input WIDTHxHEIGHT, multiples of "
