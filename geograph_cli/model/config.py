@@ -36,7 +36,10 @@ class BackboneConfig:
     name: a key of EFFICIENTNET_SCALING. width/depth: the compound-scaling multipliers.
     lite: the Lite variant (no squeeze-excitation, ReLU6, stem and head not scaled).
     drop_path_rate: stochastic-depth rate of the last block (linearly less for earlier ones).
-    bn_eps, bn_momentum: BatchNorm settings of the TensorFlow originals (PyTorch momentum).
+    bn_eps: the TensorFlow originals' BatchNorm epsilon. bn_momentum (PyTorch convention)
+    is 0.1, not the originals' 0.01: at 0.01 the running statistics of the new BiFPN and
+    heads need many hundred steps to settle, so a short CPU training validated in eval
+    mode scores every anchor at the class prior.
     """
 
     name: str = "efficientnet_lite0"
@@ -45,7 +48,7 @@ class BackboneConfig:
     lite: bool = True
     drop_path_rate: float = 0.2
     bn_eps: float = 1e-3
-    bn_momentum: float = 0.01
+    bn_momentum: float = 0.1
 
     @classmethod
     def from_name(cls, name: str, drop_path_rate: float = 0.2) -> BackboneConfig:
