@@ -13,12 +13,12 @@ from geograph_cli.cli.commands.eval import (
     methods_table,
     model_plots,
     print_table,
-    write_json,
 )
 from geograph_cli.cli.commands.train import parse_size
 from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.validate import output_dir, positive
 from geograph_cli.errors import UsageError
+from geograph_cli.export.jsonfile import write_json
 
 TINY_MODEL = {"fpn_channels": 16, "fpn_cells": 1, "head_repeats": 1, "gnn_hidden": 16}
 

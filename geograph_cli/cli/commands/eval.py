@@ -2,10 +2,7 @@
 
 from __future__ import annotations
 
-import json
 import math
-import os
-import tempfile
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -16,6 +13,7 @@ from rich.table import Table
 from geograph_cli.cli.console import info, stderr, stdout, warn
 from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.errors import UsageError
+from geograph_cli.export.jsonfile import write_json
 
 if TYPE_CHECKING:  # torch / geopandas load when the command runs, not for --help
     from geograph_cli.engine.evaluate import LoadedModel, MapEvaluation, ModelEvaluation
@@ -98,20 +96,6 @@ def class_table(summary: dict[str, float], classes: list[str]) -> Table:
     for name in classes:
         table.add_row(name, _fmt(summary.get(f"det_ap_{name}", float("nan"))))
     return table
-
-
-def write_json(path: Path, payload: dict[str, Any]) -> None:
-    """Write JSON atomically (temporary file beside it, then os.replace); NaN kept."""
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(payload, fh, indent=2, allow_nan=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def haversine_plots(ev: MapEvaluation, plots: Path) -> list[Path]:

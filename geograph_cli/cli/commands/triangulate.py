@@ -2,9 +2,6 @@
 
 from __future__ import annotations
 
-import json
-import os
-import tempfile
 from pathlib import Path
 
 import geopandas as gpd
@@ -25,6 +22,7 @@ from geograph_cli.engine.bearings import (
 )
 from geograph_cli.errors import UsageError
 from geograph_cli.export import layer_paths, objects_layer, points_layer, rays_layer, write_layers
+from geograph_cli.export.jsonfile import write_json
 from geograph_cli.metrics.geo import MapMetrics, map_metrics
 
 
@@ -67,19 +65,6 @@ def metrics_table(metrics: MapMetrics) -> Table:
     table.caption = (f"error of the {e.n} objects matched within {metrics.error_max_dist_m:g} m: "
                      f"mean {e.mean_m:.2f} m, median {e.median_m:.2f} m, p90 {e.p90_m:.2f} m")
     return table
-
-
-def _write_json(path: Path, payload: dict) -> None:
-    """Write JSON atomically (a temporary file beside it, then os.replace)."""
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            json.dump(payload, fh, indent=2, allow_nan=True)
-            fh.write("\n")
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
 
 
 def triangulate(
@@ -145,7 +130,7 @@ def triangulate(
         payload["truth"] = str(truth)
         payload["metrics"] = metrics.to_dict()
     if json_out is not None:
-        _write_json(json_out, payload)
+        write_json(json_out, payload)
         info(f"wrote {json_out}")
 
 
