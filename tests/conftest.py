@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
 import pytest
+import torch
 
 from geograph_cli.cli.main import run
 
@@ -43,3 +45,22 @@ def realdata() -> Path:
     if not REALDATA.is_dir():
         pytest.skip(f"{REALDATA} not found")
     return REALDATA
+
+
+def _single_thread() -> Iterator[None]:
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
+@pytest.fixture
+def one_torch_thread() -> Iterator[None]:
+    """One torch thread for a test: tiny models on a busy 2-core machine run faster so."""
+    yield from _single_thread()
+
+
+@pytest.fixture(scope="module")
+def one_torch_thread_module() -> Iterator[None]:
+    """One torch thread for a whole module (its module-scoped fixtures included)."""
+    yield from _single_thread()

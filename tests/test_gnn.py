@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from collections.abc import Iterator
-
 import pytest
 import torch
 
@@ -16,14 +14,7 @@ from geograph_cli.model.gnn import (
 )
 from geograph_cli.model.losses import sigmoid_focal_loss
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread() -> Iterator[None]:
-    """One torch thread: on a shared 2-core machine, two spinning threads run ~10x slower."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread_module")
 
 
 def _model(head: str = "bilinear", aggregation: str = "sum") -> tuple[DenseGNN, EdgeClassifier]:

@@ -3,12 +3,10 @@ detector and an oracle GNN, and the cached-feature path against the model's own 
 
 from __future__ import annotations
 
-from collections.abc import Iterator
 from pathlib import Path
 
 import numpy as np
 import pytest
-import torch
 from map_fixtures import TruthRun, synth_data, tiny_model
 
 from geograph_cli.engine.inference import (
@@ -24,13 +22,7 @@ from geograph_cli.engine.mapping import associate_scene, map_frame, scene_detect
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame, haversine_m
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")

@@ -4,26 +4,18 @@ from __future__ import annotations
 
 import functools
 import json
-from collections.abc import Iterator
 from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
 import pytest
-import torch
 from map_fixtures import TruthRun, save_tiny_checkpoint, synth_data, tiny_model
 
 from geograph_cli.engine import mapping
 from geograph_cli.engine.mapping import PartialStore, partial_dir
 from geograph_cli.errors import UsageError
 
-
-@pytest.fixture(autouse=True)
-def _one_thread() -> Iterator[None]:
-    threads = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(threads)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @pytest.fixture(scope="module")
