@@ -27,6 +27,7 @@ from geograph_cli.metrics.geo import (
     MapMetrics,
     Matching,
     PRCurve,
+    error_stats,
     map_metrics,
     match_greedy,
     precision_recall_curve,
@@ -151,11 +152,11 @@ class SceneEvaluator:
         out["edge_precision"] = float(reid.edges.precision) if reid else float("nan")
         out["edge_recall"] = float(reid.edges.recall) if reid else float("nan")
         out["edge_f1"] = float(reid.edges.f1) if reid else float("nan")
-        errs = np.asarray(self.geo_errors_m, dtype=float)
-        out["geo_mae_m"] = float(errs.mean()) if len(errs) else float("nan")
-        out["geo_median_m"] = float(np.median(errs)) if len(errs) else float("nan")
-        out["geo_p90_m"] = float(np.percentile(errs, 90)) if len(errs) else float("nan")
-        out["geo_matched"] = float(len(errs))
+        geo = error_stats(np.asarray(self.geo_errors_m, dtype=float))
+        out["geo_mae_m"] = geo.mean_m
+        out["geo_median_m"] = geo.median_m
+        out["geo_p90_m"] = geo.p90_m
+        out["geo_matched"] = float(geo.n)
         return out
 
     def edge_curve(self) -> tuple[np.ndarray, np.ndarray]:
