@@ -76,8 +76,6 @@ class SceneEvaluator:
     geo_errors_m: list[float] = field(default_factory=list)
     # (pred_lat, pred_lon, true_lat, true_lon) degrees of each scored object, for plots.
     geo_pairs: list[tuple[float, float, float, float]] = field(default_factory=list)
-    n_objects: int = 0
-    n_true_objects: int = 0
 
     def add_detections(self, batch: SceneBatch, views: list[int], view_of_det: np.ndarray,
                        boxes: np.ndarray, scores: np.ndarray, labels: np.ndarray) -> None:
@@ -109,7 +107,6 @@ class SceneEvaluator:
                 if inst >= 0 and np.isfinite(local[g]).all():
                     lat, lon = frame.to_geo(local[g, 0], local[g, 1])
                     truth_latlon[int(inst)] = (float(lat), float(lon))
-        self.n_true_objects += len(truth_latlon)
         if len(boxes):
             self.edges.append(scene_edges(edge_scores, det_object, view_of_det,
                                           self.edge_threshold))
@@ -120,7 +117,6 @@ class SceneEvaluator:
                        truth_latlon: dict[int, tuple[float, float]]) -> None:
         """Error of each predicted object against the true object most of its detections
         matched; each true object scored once (by its best-supported prediction)."""
-        self.n_objects += len(object_lat)
         best: dict[int, tuple[int, float, int]] = {}
         for k in range(len(object_lat)):
             ids = det_object[(object_id == k) & (det_object >= 0)]

@@ -159,8 +159,9 @@ def fuse_objects(labels: np.ndarray, det_pos: np.ndarray, det_cam: np.ndarray,
     starts = np.searchsorted(labels[order], np.arange(n_obj + 1))
     for k in range(n_obj):
         idx = order[starts[k]:starts[k + 1]]
-        info = np.linalg.inv(cov_all[idx]).sum(axis=0)
-        vec = np.einsum("nij,nj->i", np.linalg.inv(cov_all[idx]), det_pos[idx])
+        view_info = np.linalg.inv(cov_all[idx])
+        info = view_info.sum(axis=0)
+        vec = np.einsum("nij,nj->i", view_info, det_pos[idx])
         if len(np.unique(det_image[idx])) >= 2:
             t = triangulate_rays(det_cam[idx], det_bearing_deg[idx], bearing_sigma_deg)
             if t.ok:

@@ -7,7 +7,6 @@ changes its heading by the same angle; colours may be jittered; nothing is flipp
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -247,7 +246,3 @@ class SceneDataset(torch.utils.data.Dataset):
             for i in ids
         ]
 
-
-def scene_batches_per_epoch(num_scenes: int, scenes_per_batch: int) -> int:
-    """Optimiser steps in one epoch."""
-    return max(1, math.ceil(num_scenes / scenes_per_batch))
