@@ -155,3 +155,12 @@ def test_checkpoint_errors_name_the_file(tmp_path: Path) -> None:
         resolve_checkpoint(tmp_path)
     with pytest.raises(RunError, match="no such checkpoint"):
         resolve_checkpoint(tmp_path / "absent")
+
+
+def test_without_validation_the_last_epoch_is_best(tmp_path: Path, toy_data) -> None:
+    train_set, _ = toy_data
+    torch.manual_seed(0)
+    trainer = Trainer(BoxCountTask(), TrainConfig(stage="toy", epochs=3, workers=0), train_set,
+                      None, tmp_path / "run", torch.device("cpu"))
+    trainer.fit()
+    assert load_checkpoint(tmp_path / "run" / BEST_NAME).epoch == 3

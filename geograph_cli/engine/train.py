@@ -379,7 +379,7 @@ class Trainer:
                 score = row.get(key)
                 is_best = score is not None and not math.isnan(score) and (
                     not self.best or score > self.best.get(key, -math.inf))
-                if score is None and not self.best:
+                if score is None:
                     is_best = True  # no validation data: the latest is the best we know
                 if is_best:
                     self.best = dict(metrics)
