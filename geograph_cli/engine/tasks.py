@@ -146,9 +146,10 @@ class GeoGraphTask(_Task):
         for batch in batches:
             batch = batch.to(device)
             # Detection mAP over the whole score range, as the paper reports it; re-ID
-            # and geo error at the inference settings a map is made with.
-            add_detections(evaluator, batch, decoder(self._model.detector(batch.images)))
-            results = infer_scenes(self._model, batch)
+            # and geo error at the inference settings a map is made with; one forward.
+            output = self._model.detector(batch.images)
+            add_detections(evaluator, batch, decoder(output))
+            results = infer_scenes(self._model, batch, output=output)
             for views, r in zip(scene_views(batch), results, strict=True):
                 evaluator.add_association(batch, r.scene, views, r.view, r.boxes, r.scores,
                                           r.edge_scores, r.object_id, r.object_lat,

@@ -347,11 +347,13 @@ def _object_summary(view: np.ndarray, scores: np.ndarray, object_id: np.ndarray,
 @torch.no_grad()
 def infer_scenes(model: GeoGraphModel, batch: SceneBatch, score_thr: float = 0.3,
                  nms_iou: float = 0.5, edge_thr: float | None = None,
-                 cluster: str | None = None) -> list[SceneResult]:
+                 cluster: str | None = None, output: DetectorOutput | None = None
+                 ) -> list[SceneResult]:
     """Detect, build each scene's graph from the kept proposals, cluster, localise.
 
     score_thr / nms_iou: detection decoding; edge_thr and cluster ('cc' | 'cannot_link')
-    default to the config's. The model is put in eval mode for the call and restored.
+    default to the config's. output: the detector's output on batch.images in eval mode,
+    when the caller has it already. The model is put in eval mode for the call and restored.
     """
     cfg = model.config
     edge_thr = cfg.edge_threshold if edge_thr is None else edge_thr
@@ -359,7 +361,8 @@ def infer_scenes(model: GeoGraphModel, batch: SceneBatch, score_thr: float = 0.3
     was_training = model.training
     model.eval()
     try:
-        output = model.detector(batch.images)
+        if output is None:
+            output = model.detector(batch.images)
         detections = DetectionDecoder(cfg.detector, score_threshold=score_thr,
                                       iou_threshold=nms_iou)(output)
         flat = flatten_pyramid(output.features)
