@@ -4,7 +4,9 @@ Both sides compute the same function: 3 GraphConv layers (sum over the other nod
 dropout 0.2) then the paper's edge classifier W [h_i || h_j] + b on all N^2 ordered pairs,
 symmetrised. PyG works on an explicit edge list of N (N - 1) edges and materialises the
 (N^2, 2H) pair features; ours uses sum-minus-self and a broadcast add (see gnn.py).
-The weights are shared, and the outputs are checked equal before timing.
+The weights are shared, and the outputs are checked equal before timing. A last column
+times our default configuration (residual layers and the distance edge head), which PyG
+is not asked to match.
 
 Times are the best of >= 3 repeats (at least --min-time seconds) after 3 warm-up steps.
 Each (implementation, N) runs in a fresh subprocess so its peak memory (VmHWM above the
@@ -81,7 +83,7 @@ def _fully_connected(n: int, device: torch.device) -> tuple[torch.Tensor, torch.
 def _build(n: int, device: torch.device, seed: int = 0
            ) -> tuple[DenseGNN, EdgeClassifier, torch.Tensor]:
     torch.manual_seed(seed)
-    dense = DenseGNN(FEATURES, HIDDEN, LAYERS, dropout=0.2).to(device)
+    dense = DenseGNN(FEATURES, HIDDEN, LAYERS, dropout=0.2, residual=False).to(device)
     head = EdgeClassifier(HIDDEN, "paper").to(device)
     x = torch.randn(n, FEATURES, device=device)
     return dense, head, x
@@ -111,12 +113,14 @@ def _step_fn(impl: str, n: int, device: torch.device, train: bool):
         def logits() -> torch.Tensor:
             return head(dense(x[None], mask))[0]
         params = [*dense.parameters(), *head.parameters()]
-    elif impl == "ours_bilinear":
-        bilinear = EdgeClassifier(HIDDEN, "bilinear").to(device)
+    elif impl == "ours_default":
+        default_gnn = DenseGNN(FEATURES, HIDDEN, LAYERS, dropout=0.2, aggregation="mean",
+                               residual=True).to(device)
+        distance = EdgeClassifier(HIDDEN, "distance").to(device)
 
         def logits() -> torch.Tensor:
-            return bilinear(dense(x[None], mask))[0]
-        params = [*dense.parameters(), *bilinear.parameters()]
+            return distance(default_gnn(x[None], mask))[0]
+        params = [*default_gnn.parameters(), *distance.parameters()]
     else:
         pyg = _pyg_model(dense).to(device)
         edge_index, pairs = _fully_connected(n, device)
@@ -214,13 +218,13 @@ def main() -> None:
           f"+ pairwise edge classifier, {mode}, device={args.device}, "
           f"threads={args.threads}; max |logit difference| = {err:.2e}")
     print(f"{'N':>6} {'ours ms':>10} {'PyG ms':>10} {'speed-up':>9} {'ours MiB':>9} "
-          f"{'PyG MiB':>9} {'mem ratio':>9} {'bilinear ms':>12}")
+          f"{'PyG MiB':>9} {'mem ratio':>9} {'default ms':>11}")
     rows = []
     for n in args.sizes:
         ours = run_one("ours", n, args)
-        bil = run_one("ours_bilinear", n, args)
+        default = run_one("ours_default", n, args)
         pyg = run_one("pyg", n, args) if n <= args.pyg_max_nodes else None
-        rows.append({"n": n, "ours": ours, "bilinear": bil, "pyg": pyg})
+        rows.append({"n": n, "ours": ours, "default": default, "pyg": pyg})
 
         def cell(r: dict[str, Any] | None, key: str) -> str:
             return f"{r[key]:.2f}" if r else "-"
@@ -229,7 +233,7 @@ def main() -> None:
                if pyg and ours else "-")
         print(f"{n:>6} {cell(ours, 'ms'):>10} {cell(pyg, 'ms'):>10} {speed:>9} "
               f"{cell(ours, 'peak_mib'):>9} {cell(pyg, 'peak_mib'):>9} {mem:>9} "
-              f"{cell(bil, 'ms'):>12}", flush=True)
+              f"{cell(default, 'ms'):>11}", flush=True)
     if args.json:
         args.json.write_text(json.dumps(rows, indent=1))
 

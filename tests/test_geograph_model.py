@@ -60,7 +60,7 @@ def fake_batch() -> SceneBatch:
     )
 
 
-@pytest.mark.parametrize("metadata,head", [("relative", "bilinear"), ("paper", "paper"),
+@pytest.mark.parametrize("metadata,head", [("relative", "distance"), ("paper", "paper"),
                                            ("none", "bilinear")])
 def test_losses_finite_and_every_head_reaches_the_backbone(metadata: str, head: str) -> None:
     torch.manual_seed(0)

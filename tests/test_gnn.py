@@ -6,21 +6,25 @@ import pytest
 import torch
 
 from geograph_cli.model.gnn import (
+    EDGE_HEADS,
     DenseGNN,
     DenseGraphConv,
     EdgeClassifier,
     edge_focal_loss,
     edge_mask,
+    squared_distances,
 )
 from geograph_cli.model.losses import sigmoid_focal_loss
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread_module")
 
 
-def _model(head: str = "bilinear", aggregation: str = "sum") -> tuple[DenseGNN, EdgeClassifier]:
+def _model(head: str = "distance", aggregation: str = "sum", residual: bool = True
+           ) -> tuple[DenseGNN, EdgeClassifier]:
     torch.manual_seed(0)
-    gnn = DenseGNN(6, 16, num_layers=3, dropout=0.2, aggregation=aggregation).eval()
-    return gnn, EdgeClassifier(16, head).eval()
+    gnn = DenseGNN(6, 16, num_layers=3, dropout=0.2, aggregation=aggregation,
+                   residual=residual).eval()
+    return gnn, EdgeClassifier(16, head, embed_dim=8).eval()
 
 
 @pytest.mark.parametrize("aggregation", ["sum", "mean"])
@@ -37,9 +41,10 @@ def test_graphconv_matches_explicit_neighbour_sum(aggregation: str) -> None:
         assert torch.allclose(out[i], expected, atol=1e-5)
 
 
-@pytest.mark.parametrize("head", ["paper", "bilinear"])
-def test_permutation_equivariance(head: str) -> None:
-    gnn, edges = _model(head)
+@pytest.mark.parametrize("residual", [True, False])
+@pytest.mark.parametrize("head", EDGE_HEADS)
+def test_permutation_equivariance(head: str, residual: bool) -> None:
+    gnn, edges = _model(head, residual=residual)
     x = torch.randn(1, 7, 6)
     mask = torch.ones(1, 7, dtype=torch.bool)
     perm = torch.randperm(7)
@@ -49,7 +54,7 @@ def test_permutation_equivariance(head: str) -> None:
     assert torch.allclose(logits[:, perm][:, :, perm], logits_p, atol=1e-5)
 
 
-@pytest.mark.parametrize("head", ["paper", "bilinear"])
+@pytest.mark.parametrize("head", EDGE_HEADS)
 def test_edge_logits_symmetric(head: str) -> None:
     gnn, edges = _model(head)
     h = gnn(torch.randn(2, 9, 6), torch.ones(2, 9, dtype=torch.bool))
@@ -58,9 +63,38 @@ def test_edge_logits_symmetric(head: str) -> None:
     assert torch.allclose(logits, logits.transpose(1, 2), atol=1e-6)
 
 
+def test_residual_layers_add_their_input() -> None:
+    torch.manual_seed(0)
+    gnn = DenseGNN(3, 5, num_layers=2, dropout=0.0, aggregation="mean", residual=True)
+    x, mask = torch.randn(1, 4, 3), torch.ones(1, 4, dtype=torch.bool)
+    first = torch.relu(gnn.layers[0](x, mask))
+    expected = first + torch.relu(gnn.layers[1](first, mask))
+    assert torch.allclose(gnn(x, mask), expected, atol=1e-6)
+    gnn.residual = False
+    assert torch.allclose(gnn(x, mask), torch.relu(gnn.layers[1](first, mask)), atol=1e-6)
+
+
+def test_squared_distances_known_answer() -> None:
+    e = torch.tensor([[[0.0, 0.0], [3.0, 4.0], [1.0, 0.0]]])
+    expected = torch.tensor([[[0.0, 25.0, 1.0], [25.0, 0.0, 20.0], [1.0, 20.0, 0.0]]])
+    d2 = squared_distances(e)
+    assert torch.allclose(d2, expected)
+    assert bool((d2 == d2.transpose(1, 2)).all()) and bool((d2 >= 0).all())
+
+
+def test_distance_head_scores_identical_embeddings_highest() -> None:
+    edges = EdgeClassifier(4, "distance", embed_dim=3)
+    h = torch.tensor([[[1.0, 0.0, 2.0, 0.0], [1.0, 0.0, 2.0, 0.0], [0.0, 3.0, 0.0, 1.0]]])
+    with torch.no_grad():
+        edges.pair.weight.zero_()  # no additive part: the score is the distance alone
+        logits = edges(h)[0]
+    assert torch.isclose(logits[0, 1], edges.pair.bias[0])
+    assert logits[0, 1] > logits[0, 2] and logits[1, 0] > logits[1, 2]
+
+
 @pytest.mark.parametrize("aggregation", ["sum", "mean"])
 def test_padding_does_not_change_real_outputs(aggregation: str) -> None:
-    gnn, edges = _model("bilinear", aggregation)
+    gnn, edges = _model("distance", aggregation)
     x = torch.randn(1, 5, 6)
     mask = torch.ones(1, 5, dtype=torch.bool)
     padded = torch.cat([x, torch.randn(1, 3, 6) * 50], dim=1)  # garbage in the padding
@@ -103,7 +137,7 @@ def _fit_two_objects(head: str) -> float:
     """Train on two objects x two views; return the worst margin over edges (>0: all right)."""
     torch.manual_seed(0)
     gnn = DenseGNN(4, 16, num_layers=3, dropout=0.0)
-    edges = EdgeClassifier(16, head)
+    edges = EdgeClassifier(16, head, embed_dim=8)
     x = torch.tensor([[[1.0, 0, 1, 0], [1.0, 0, 0, 1], [0, 1.0, 1, 0], [0, 1.0, 0, 1]]])
     mask = torch.ones(1, 4, dtype=torch.bool)
     target = torch.tensor([[0, 0, 1, 1]]).transpose(0, 1) == torch.tensor([[0, 0, 1, 1]])
@@ -120,7 +154,8 @@ def _fit_two_objects(head: str) -> float:
     return float((logits * sign)[off].min())
 
 
-def test_bilinear_head_separates_objects_the_paper_head_cannot() -> None:
+def test_pairwise_heads_separate_objects_the_paper_head_cannot() -> None:
+    assert _fit_two_objects("distance") > 0
     assert _fit_two_objects("bilinear") > 0
     assert _fit_two_objects("paper") <= 0  # additive scores: provably impossible
 
@@ -130,3 +165,5 @@ def test_bad_options() -> None:
         DenseGraphConv(2, 2, "max")
     with pytest.raises(ValueError, match="edge head"):
         EdgeClassifier(2, "mlp")
+    with pytest.raises(ValueError, match="embedding width"):
+        EdgeClassifier(2, "distance", embed_dim=0)

@@ -81,6 +81,7 @@ def test_detector_stage_then_init_detector(cli, tiny_data, tmp_path) -> None:
         (["--image-size", "wide"], "--image-size"),
         (["--preset", "d9"], "--preset"),
         (["--metadata", "gps"], "metadata"),
+        (["--edge-head", "mlp"], "edge_head"),
         (["--resume"], "--resume"),
     ],
 )

@@ -71,11 +71,16 @@ class GeoGraphConfig:
     gnn_*: GNN width, depth, dropout and neighbour aggregation: 'mean' (default) or the
     paper's 'sum', whose activations grow with the node count on a complete graph (about
     N^(layers-1) at init: ~3e4 at 256 nodes), which saturates the edge logits;
-    edge_head: 'bilinear' (default) or 'paper' (additive, see gnn.EdgeClassifier);
+    gnn_residual: skip connections around layers 2.. (gnn.DenseGNN);
+    edge_head: 'distance' (default), 'bilinear' or 'paper' (additive, see
+    gnn.EdgeClassifier); edge_embed_dim: the distance head's embedding width;
     metadata: node encoding 'relative' (default) | 'paper' | 'none'; metric_scale_m divides
     metric node inputs; min_depression_deg clamps the flat-ground projection at the horizon;
     max_*: the training graph's node budget (graph.NodeCaps);
-    *_weight: loss weights; edge_focal_*: the edge focal loss;
+    *_weight: loss weights; edge_focal_*: the edge focal loss, by default alpha 0.5 and
+    gamma 0 (balanced cross-entropy): its probabilities are calibrated, so the 0.5
+    threshold means "more likely the same object than not"; with gamma 2 the val edge
+    scores sat on either side of 0.5 from one run to the next (README, end to end);
     geo_hidden / geo_scale_m: geo net width and the unit (metres) of its output and loss;
     cluster / edge_threshold: how inference turns edge scores into objects.
     """
@@ -85,7 +90,9 @@ class GeoGraphConfig:
     gnn_layers: int = 3
     gnn_dropout: float = 0.2
     gnn_aggregation: str = "mean"
-    edge_head: str = "bilinear"
+    gnn_residual: bool = True
+    edge_head: str = "distance"
+    edge_embed_dim: int = 32
     metadata: str = "relative"
     metric_scale_m: float = 20.0
     min_depression_deg: float = DEFAULT_MIN_DEPRESSION_DEG
@@ -95,8 +102,8 @@ class GeoGraphConfig:
     det_weight: float = 1.0
     reid_weight: float = 1.0
     geo_weight: float = 1.0
-    edge_focal_alpha: float = 0.25
-    edge_focal_gamma: float = 2.0
+    edge_focal_alpha: float = 0.5
+    edge_focal_gamma: float = 0.0
     geo_hidden: int = 64
     geo_scale_m: float = 10.0
     cluster: str = "cannot_link"
@@ -108,8 +115,8 @@ class GeoGraphConfig:
         for name, allowed in choices.items():
             if getattr(self, name) not in allowed:
                 raise ValueError(f"{name} must be one of {allowed}, got {getattr(self, name)!r}")
-        if self.gnn_hidden < 1 or self.gnn_layers < 1 or self.geo_hidden < 1:
-            raise ValueError("gnn_hidden, gnn_layers and geo_hidden must be >= 1")
+        if min(self.gnn_hidden, self.gnn_layers, self.geo_hidden, self.edge_embed_dim) < 1:
+            raise ValueError("gnn_hidden, gnn_layers, geo_hidden and edge_embed_dim must be >= 1")
         if not 0.0 <= self.gnn_dropout < 1.0:
             raise ValueError(f"gnn_dropout must be in [0, 1), got {self.gnn_dropout}")
         if min(self.metric_scale_m, self.geo_scale_m, self.min_depression_deg) <= 0:
@@ -156,8 +163,9 @@ class GeoGraphModel(nn.Module):
         self.config = config
         self.detector = EfficientDetNet(config.detector)
         self.gnn = DenseGNN(config.node_dim, config.gnn_hidden, config.gnn_layers,
-                            config.gnn_dropout, config.gnn_aggregation)
-        self.edge_head = EdgeClassifier(config.gnn_hidden, config.edge_head)
+                            config.gnn_dropout, config.gnn_aggregation, config.gnn_residual)
+        self.edge_head = EdgeClassifier(config.gnn_hidden, config.edge_head,
+                                        config.edge_embed_dim)
         self.geonet = GeoNet(config.geo_hidden, config.geo_scale_m)
         self.detection_loss = DetectionLoss(config.detector)
 
@@ -261,16 +269,20 @@ def _true_positions(batch: SceneBatch, nodes: SceneNodes, device: torch.device
 
 
 def geograph_losses(model: GeoGraphModel, batch: SceneBatch,
-                    generator: torch.Generator | None = None) -> dict[str, torch.Tensor]:
+                    generator: torch.Generator | None = None,
+                    output: DetectorOutput | None = None) -> dict[str, torch.Tensor]:
     """Joint losses of one batch: {'det', 'det_cls', 'det_box', 'reid', 'geo', 'total'}.
 
     det: the detector's focal + box loss (difficult boxes ignored); reid: edge focal loss
     over each scene's training graph (positive + sampled negative anchors) against G_gt;
     geo: MSE (in geo_scale_m units) of the refined positions of positive nodes with a known
     object position. total = det_weight det + reid_weight reid + geo_weight geo.
+    output: the detector's output on batch.images when the caller has it (e.g. computed
+    once with the detector frozen); by default the detector runs here.
     """
     cfg = model.config
-    output = model.detector(batch.images)
+    if output is None:
+        output = model.detector(batch.images)
     det = model.detection_loss(output, batch.boxes, batch.labels, ignore=batch.difficult)
     flat = flatten_pyramid(output.features)
     inputs, targets, refined, truths = [], [], [], []

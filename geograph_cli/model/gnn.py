@@ -4,7 +4,8 @@ Scenes are batched with padding: node features (S, N, F) and a mask (S, N), True
 nodes. On a fully connected graph the GraphConv neighbourhood sum is
 ``sum_{j != i} x_j = (sum_j x_j) - x_i``, one O(N F) reduction per scene (padding masked
 out), so no adjacency matrix or scatter is needed. The edge logit of the paper,
-``W [h_i || h_j] + b = W_a h_i + W_b h_j + b``, is a broadcast add of two (S, N) vectors.
+``W [h_i || h_j] + b = W_a h_i + W_b h_j + b``, is a broadcast add of two (S, N) vectors;
+the distance head's squared distances are one batched matmul.
 """
 
 from __future__ import annotations
@@ -15,7 +16,7 @@ from torch import nn
 from geograph_cli.model.losses import sigmoid_focal_loss
 
 AGGREGATIONS = ("sum", "mean")
-EDGE_HEADS = ("paper", "bilinear")
+EDGE_HEADS = ("distance", "bilinear", "paper")
 
 
 class DenseGraphConv(nn.Module):
@@ -45,10 +46,18 @@ class DenseGraphConv(nn.Module):
 
 
 class DenseGNN(nn.Module):
-    """num_layers DenseGraphConv layers, each followed by ReLU and dropout."""
+    """num_layers DenseGraphConv layers, each followed by ReLU and dropout.
+
+    residual: every layer after the first adds its output to its input
+    (x <- x + dropout(relu(conv(x)))). Without it three plain ReLU layers at PyTorch's
+    default init shrink the node embeddings several-fold, and the edge head trained on
+    frozen detector features stayed near chance for hundreds of steps (pair ranking AUC
+    0.73 against 0.98 with the skips, 300 steps; README, end to end).
+    """
 
     def __init__(self, in_dim: int, hidden_dim: int = 128, num_layers: int = 3,
-                 dropout: float = 0.2, aggregation: str = "sum") -> None:
+                 dropout: float = 0.2, aggregation: str = "sum", residual: bool = True
+                 ) -> None:
         super().__init__()
         if num_layers < 1:
             raise ValueError(f"the GNN needs at least one layer, got {num_layers}")
@@ -56,12 +65,14 @@ class DenseGNN(nn.Module):
         self.layers = nn.ModuleList(
             DenseGraphConv(a, b, aggregation) for a, b in zip(dims[:-1], dims[1:], strict=True))
         self.dropout = nn.Dropout(dropout)
+        self.residual = residual
         self.out_dim = hidden_dim
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor) -> torch.Tensor:
         """x (S, N, in_dim), mask (S, N) -> node embeddings (S, N, hidden_dim)."""
-        for layer in self.layers:
-            x = self.dropout(torch.relu(layer(x, mask)))
+        for k, layer in enumerate(self.layers):
+            y = self.dropout(torch.relu(layer(x, mask)))
+            x = x + y if self.residual and k > 0 else y
         return x
 
 
@@ -73,19 +84,31 @@ class EdgeClassifier(nn.Module):
     separate two objects: for nodes {1, 2} of one and {3, 4} of another, the positive
     pairs (1,2), (3,4) and the negative pairs (1,3), (2,4) have the same total u1+u2+u3+u4,
     which cannot be both > 0 and < 0. Kept for the paper's configuration.
-    head 'bilinear' (default): adds a diagonal bilinear similarity
-    sum_k w_k h_ik h_jk, one batched (N, H) x (H, N) matmul per scene, symmetric by
-    construction, so nodes with matching embeddings score high whatever else is there.
+    head 'bilinear': adds a diagonal bilinear similarity sum_k w_k h_ik h_jk, one
+    batched (N, H) x (H, N) matmul per scene.
+    head 'distance' (default): adds -exp(s) ||P h_i - P h_j||^2, P a learnt (H -> embed_dim)
+    projection: "same object" becomes "close in a learnt space", which a linear P can
+    read straight off the positional metadata (two views of one tree project to nearby
+    ground points), where a bilinear score must build a distance out of products.
+    The additive part stays, so background nodes can be pushed away from everything.
     """
 
-    def __init__(self, hidden_dim: int, head: str = "bilinear") -> None:
+    def __init__(self, hidden_dim: int, head: str = "distance", embed_dim: int = 32) -> None:
         super().__init__()
         if head not in EDGE_HEADS:
             raise ValueError(f"edge head must be one of {EDGE_HEADS}, got {head!r}")
+        if embed_dim < 1:
+            raise ValueError(f"edge embedding width must be >= 1, got {embed_dim}")
         self.head = head
         self.pair = nn.Linear(2 * hidden_dim, 1)
         self.similarity = nn.Parameter(torch.ones(hidden_dim) / hidden_dim) \
             if head == "bilinear" else None
+        self.embed = nn.Linear(hidden_dim, embed_dim) if head == "distance" else None
+        self.log_scale = nn.Parameter(torch.zeros(())) if head == "distance" else None
+        if head == "distance":
+            # Identical embeddings start well above the 0.5 threshold (sigmoid(2) = 0.88),
+            # so the loss first pulls different objects apart instead of learning the prior.
+            nn.init.constant_(self.pair.bias, 2.0)
 
     def forward(self, h: torch.Tensor) -> torch.Tensor:
         """h (S, N, H) -> logits (S, N, N), logits[s, i, j] == logits[s, j, i]."""
@@ -98,7 +121,17 @@ class EdgeClassifier(nn.Module):
         logits = (directed + directed.transpose(1, 2)) / 2.0
         if self.similarity is not None:
             logits = logits + (h * self.similarity) @ h.transpose(1, 2)
+        if self.embed is not None and self.log_scale is not None:
+            logits = logits - self.log_scale.exp() * squared_distances(self.embed(h))
         return logits
+
+
+def squared_distances(e: torch.Tensor) -> torch.Tensor:
+    """Pairwise squared Euclidean distances (S, N, N) of embeddings (S, N, D), exactly
+    symmetric and >= 0 (|a|^2 + |b|^2 - 2 a.b, one batched matmul, no (S, N, N, D) tensor)."""
+    sq = (e * e).sum(-1)
+    d2 = sq.unsqueeze(2) + sq.unsqueeze(1) - 2.0 * e @ e.transpose(1, 2)
+    return ((d2 + d2.transpose(1, 2)) / 2.0).clamp(min=0.0)
 
 
 def edge_mask(mask: torch.Tensor) -> torch.Tensor:

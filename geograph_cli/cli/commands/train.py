@@ -83,6 +83,8 @@ def train(
     cluster: str = typer.Option("cannot_link", "--cluster",
                                 help="Inference clustering: cannot_link or cc."),
     gnn_hidden: int = typer.Option(128, "--gnn-hidden", help="GNN width."),
+    edge_head: str = typer.Option("distance", "--edge-head",
+                                  help="Edge classifier: distance, bilinear or paper."),
     backbone: str = typer.Option(None, "--backbone", help="Override the preset's backbone."),
     fpn_channels: int = typer.Option(None, "--fpn-channels", help="Override BiFPN width."),
     fpn_cells: int = typer.Option(None, "--fpn-cells", help="Override BiFPN cells."),
@@ -143,7 +145,7 @@ def train(
                               head_repeats, pretrained)
     try:
         model_cfg = GeoGraphConfig(detector=det_cfg, metadata=metadata, cluster=cluster,
-                                   gnn_hidden=gnn_hidden)
+                                   gnn_hidden=gnn_hidden, edge_head=edge_head)
     except ValueError as exc:
         raise UsageError(str(exc)) from None
     cfg = TrainConfig(stage=stage, epochs=epochs, max_steps=max_steps,

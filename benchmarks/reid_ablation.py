@@ -1,0 +1,217 @@
+"""The paper's Table 2 ablation on our model: which camera metadata the GNN gets, and how
+edge scores become objects, all on one fixed detector.
+
+For each metadata encoding (none = appearance only, paper = camera offset and heading,
+relative = the box's flat-ground position, bearing and range), the GNN, edge head and geo
+net are trained from the same seed for the same steps on the train split, the detector
+frozen at the weights of a given run (its outputs are computed once per scene and reused,
+which makes a few hundred steps take a minute instead of an hour). Each model then scores
+the val split with SceneEvaluator (the metrics of `geograph train` and `geograph eval`),
+clustering with connected components (the paper) and with cannot-link; the bearings-only
+geometry baseline (engine.baselines) scores the same detections beside them.
+
+Freezing the detector isolates the re-identification part; the end-to-end run of the
+README trains everything together. Not a test; run (about 5 minutes on 2 cores):
+
+    python benchmarks/reid_ablation.py --data DATA --detector RUN --steps 600
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from dataclasses import replace
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from geograph_cli.data.index import PreparedDataset
+from geograph_cli.engine.baselines import geometry_association
+from geograph_cli.engine.batch import SceneBatch
+from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
+from geograph_cli.engine.evaluate import SceneEvaluator, match_detections, split_scenes
+from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+from geograph_cli.engine.tasks import DETECTOR_KIND
+from geograph_cli.metrics.reid import SceneEdges, edge_prf, scene_edges
+from geograph_cli.model.config import DetectorConfig
+from geograph_cli.model.detector import DetectorOutput
+from geograph_cli.model.geograph import (
+    GeoGraphConfig,
+    GeoGraphModel,
+    geograph_losses,
+    infer_scenes,
+    scene_views,
+)
+from geograph_cli.model.metadata import METADATA_KINDS
+
+Cached = list[tuple[SceneBatch, DetectorOutput]]
+
+
+def detector_weights(run: Path) -> tuple[DetectorConfig, dict[str, torch.Tensor]]:
+    """The detector config and state dict of a detector-stage or end-to-end run."""
+    ckpt = load_checkpoint(resolve_checkpoint(run))
+    if ckpt.model_kind == DETECTOR_KIND:
+        return DetectorConfig.from_dict(ckpt.model_config), ckpt.model_state
+    config = GeoGraphConfig.from_dict(ckpt.model_config)
+    state = {k.removeprefix("detector."): v for k, v in ckpt.model_state.items()
+             if k.startswith("detector.")}
+    return config.detector, state
+
+
+def build_model(config: GeoGraphConfig, state: dict[str, torch.Tensor]) -> GeoGraphModel:
+    """A GeoGraph model whose detector is loaded, in eval mode and frozen."""
+    model = GeoGraphModel(config)
+    model.detector.load_state_dict(state)
+    model.detector.eval()
+    for p in model.detector.parameters():
+        p.requires_grad_(False)
+    return model
+
+
+@torch.no_grad()
+def cache_outputs(model: GeoGraphModel, dataset: PreparedDataset, split: str,
+                  classes: list[str], scenes_per_batch: int) -> Cached:
+    """Each batch of a split's scenes with the frozen detector's output on it."""
+    scenes = SceneDataset(split_scenes(dataset, split), dataset.cameras, dataset.annotations,
+                          dataset.image_path, classes, model.config.detector.image_size,
+                          AugmentConfig.off())
+    batches = [collate_scenes([scenes[k] for k in range(i, min(i + scenes_per_batch,
+                                                              len(scenes)))])
+               for i in range(0, len(scenes), scenes_per_batch)]
+    return [(b, model.detector(b.images)) for b in batches]
+
+
+def train_heads(model: GeoGraphModel, train: Cached, steps: int, lr: float, seed: int
+                ) -> list[float]:
+    """Adam on the GNN, edge head and geo net for `steps` batches; re-ID loss per step."""
+    torch.manual_seed(seed)
+    params = [p for p in model.parameters() if p.requires_grad]
+    optimiser = torch.optim.Adam(params, lr=lr)
+    generator = torch.Generator().manual_seed(seed)
+    order = np.random.default_rng(seed)
+    losses = []
+    perm: list[int] = []
+    for _ in range(steps):
+        if not perm:
+            perm = order.permutation(len(train)).tolist()
+        batch, output = train[perm.pop()]
+        model.train()
+        model.detector.eval()
+        loss = geograph_losses(model, batch, generator, output=output)
+        optimiser.zero_grad()
+        (loss["reid"] * model.config.reid_weight + loss["geo"] * model.config.geo_weight
+         ).backward()
+        optimiser.step()
+        losses.append(float(loss["reid"].detach()))
+    return losses
+
+
+def detection_objects(batch: SceneBatch, views: list[int], view: np.ndarray,
+                      boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
+    """The true instance id each detection (d,) matches in its view, -1 for none."""
+    out = np.full(len(boxes), -1, dtype=int)
+    for v in views:
+        at = np.flatnonzero(view == v)
+        matched = match_detections(boxes[at], scores[at],
+                                   batch.boxes[v].cpu().numpy().reshape(-1, 4))
+        ok = matched >= 0
+        out[at[ok]] = batch.instance_ids[v].cpu().numpy()[matched[ok]]
+    return out
+
+
+def score(model: GeoGraphModel, val: Cached, classes: list[str], cluster: str,
+          geometry: bool = False) -> dict[str, float]:
+    """Re-ID mAP, edge P/R/F1 and geo error on the cached val batches, and the clustering's
+    pairwise precision / recall / F1: a cross-view pair of matched detections counts as
+    predicted when both land in one object (scored like edges with 0/1 scores), and
+    objects per true object seen."""
+    evaluator = SceneEvaluator(model.config.detector.num_classes, classes,
+                               model.config.edge_threshold)
+    together: list[SceneEdges] = []
+    n_objects = n_true = 0
+    for batch, output in val:
+        results = infer_scenes(model, batch, cluster=cluster, output=output)
+        for views, r in zip(scene_views(batch), results, strict=True):
+            edge_scores, object_id = r.edge_scores, r.object_id
+            lat, lon = r.object_lat, r.object_lon
+            if geometry:
+                g = geometry_association(batch, r.view, r.boxes)
+                edge_scores, object_id, lat, lon = (g.edge_scores, g.object_id,
+                                                    g.object_lat, g.object_lon)
+            evaluator.add_association(batch, r.scene, views, r.view, r.boxes, r.scores,
+                                      edge_scores, object_id, lat, lon)
+            det_object = detection_objects(batch, views, r.view, r.boxes, r.scores)
+            same_object = (object_id[:, None] == object_id[None, :]).astype(float)
+            together.append(scene_edges(same_object, det_object, r.view))
+            n_objects += len(np.unique(object_id[det_object >= 0]))
+            n_true += len(np.unique(det_object[det_object >= 0]))
+    s = evaluator.summary()
+    clusters = edge_prf(together, 0.5)
+    out = {k: s[k] for k in ("reid_map", "edge_precision", "edge_recall", "edge_f1",
+                             "geo_mae_m", "geo_median_m", "geo_matched")}
+    out.update(cluster_precision=clusters.precision, cluster_recall=clusters.recall,
+               cluster_f1=clusters.f1, objects_per_true=n_objects / max(n_true, 1))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True, help="prepared dataset")
+    ap.add_argument("--detector", type=Path, required=True,
+                    help="run (or .pt) whose detector weights are frozen")
+    ap.add_argument("--steps", type=int, default=600)
+    ap.add_argument("--lr", type=float, default=1e-3)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--scenes-per-batch", type=int, default=2)
+    ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--metadata", nargs="+", default=list(("none", "paper", "relative")),
+                    choices=METADATA_KINDS)
+    ap.add_argument("--json", type=Path, help="also write the figures here")
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+
+    det_cfg, state = detector_weights(args.detector)
+    dataset = PreparedDataset.open(args.data)
+    classes = list(dataset.classes)
+    base = GeoGraphConfig(detector=det_cfg)
+    t0 = time.perf_counter()
+    reference = build_model(base, state)
+    train = cache_outputs(reference, dataset, "train", classes, args.scenes_per_batch)
+    val = cache_outputs(reference, dataset, "val", classes, args.scenes_per_batch)
+    print(f"detector outputs cached for {len(train)} train and {len(val)} val batches in "
+          f"{time.perf_counter() - t0:.0f} s", flush=True)
+
+    rows: list[dict[str, object]] = []
+    # The baseline clusters with its own bearing matcher: one row.
+    rows.append({"model": "geometry baseline", "cluster": "bearings",
+                 **score(reference, val, classes, "cc", geometry=True)})
+    for kind in args.metadata:
+        torch.manual_seed(args.seed)
+        model = build_model(replace(base, metadata=kind), state)
+        t = time.perf_counter()
+        losses = train_heads(model, train, args.steps, args.lr, args.seed)
+        seconds = time.perf_counter() - t
+        print(f"metadata {kind}: {args.steps} steps in {seconds:.0f} s, re-ID loss "
+              f"{np.mean(losses[:20]):.3f} -> {np.mean(losses[-20:]):.3f}", flush=True)
+        for cluster in ("cc", "cannot_link"):
+            rows.append({"model": f"GNN, metadata {kind}", "cluster": cluster,
+                         "train_s": round(seconds, 1), **score(model, val, classes, cluster)})
+
+    print(f"\n{'model':<24} {'cluster':<12} {'re-ID mAP':>9} {'edge P':>7} {'edge R':>7} "
+          f"{'edge F1':>7} {'clust P':>7} {'clust R':>7} {'clust F1':>8} {'obj/true':>8} "
+          f"{'geo MAE m':>9} {'median m':>8}")
+    for r in rows:
+        print(f"{r['model']:<24} {r['cluster']:<12} {r['reid_map']:>9.3f} "
+              f"{r['edge_precision']:>7.3f} {r['edge_recall']:>7.3f} {r['edge_f1']:>7.3f} "
+              f"{r['cluster_precision']:>7.3f} {r['cluster_recall']:>7.3f} "
+              f"{r['cluster_f1']:>8.3f} {r['objects_per_true']:>8.2f} "
+              f"{r['geo_mae_m']:>9.2f} {r['geo_median_m']:>8.2f}")
+    if args.json:
+        args.json.write_text(json.dumps({"args": {k: str(v) for k, v in vars(args).items()},
+                                         "rows": rows}, indent=1))
+
+
+if __name__ == "__main__":
+    main()
