@@ -11,9 +11,13 @@ clustering with connected components (the paper) and with cannot-link; the beari
 geometry baseline (engine.baselines) scores the same detections beside them.
 
 Freezing the detector isolates the re-identification part; the end-to-end run of the
-README trains everything together. Not a test; run (about 5 minutes on 2 cores):
+README trains everything together. A variant is a metadata encoding, optionally with
+GeoGraphConfig overrides (``relative,edge_head=bilinear,gnn_residual=false``), so other
+design choices are compared the same way. Not a test; run (minutes on 2 cores):
 
     python benchmarks/reid_ablation.py --data DATA --detector RUN --steps 600
+    python benchmarks/reid_ablation.py --data DATA --detector RUN --steps 300 \
+        --variants relative relative,edge_head=bilinear relative,gnn_residual=false
 """
 
 from __future__ import annotations
@@ -31,10 +35,9 @@ from geograph_cli.data.index import PreparedDataset
 from geograph_cli.engine.baselines import geometry_association
 from geograph_cli.engine.batch import SceneBatch
 from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
-from geograph_cli.engine.evaluate import SceneEvaluator, match_detections, split_scenes
+from geograph_cli.engine.evaluate import SceneEvaluator, split_scenes
 from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
 from geograph_cli.engine.tasks import DETECTOR_KIND
-from geograph_cli.metrics.reid import SceneEdges, edge_prf, scene_edges
 from geograph_cli.model.config import DetectorConfig
 from geograph_cli.model.detector import DetectorOutput
 from geograph_cli.model.geograph import (
@@ -47,6 +50,21 @@ from geograph_cli.model.geograph import (
 from geograph_cli.model.metadata import METADATA_KINDS
 
 Cached = list[tuple[SceneBatch, DetectorOutput]]
+
+
+def parse_variant(text: str) -> tuple[str, dict[str, object]]:
+    """'relative,edge_head=bilinear,gnn_dropout=0' -> ('relative', {overrides})."""
+    kind, *pairs = text.split(",")
+    if kind not in METADATA_KINDS:
+        raise SystemExit(f"--variants: {kind!r} is not a metadata encoding {METADATA_KINDS}")
+    overrides: dict[str, object] = {"metadata": kind}
+    for pair in pairs:
+        key, _, raw = pair.partition("=")
+        try:
+            overrides[key] = json.loads(raw)
+        except json.JSONDecodeError:
+            overrides[key] = raw
+    return text, overrides
 
 
 def detector_weights(run: Path) -> tuple[DetectorConfig, dict[str, torch.Tensor]]:
@@ -108,29 +126,12 @@ def train_heads(model: GeoGraphModel, train: Cached, steps: int, lr: float, seed
     return losses
 
 
-def detection_objects(batch: SceneBatch, views: list[int], view: np.ndarray,
-                      boxes: np.ndarray, scores: np.ndarray) -> np.ndarray:
-    """The true instance id each detection (d,) matches in its view, -1 for none."""
-    out = np.full(len(boxes), -1, dtype=int)
-    for v in views:
-        at = np.flatnonzero(view == v)
-        matched = match_detections(boxes[at], scores[at],
-                                   batch.boxes[v].cpu().numpy().reshape(-1, 4))
-        ok = matched >= 0
-        out[at[ok]] = batch.instance_ids[v].cpu().numpy()[matched[ok]]
-    return out
-
-
 def score(model: GeoGraphModel, val: Cached, classes: list[str], cluster: str,
           geometry: bool = False) -> dict[str, float]:
-    """Re-ID mAP, edge P/R/F1 and geo error on the cached val batches, and the clustering's
-    pairwise precision / recall / F1: a cross-view pair of matched detections counts as
-    predicted when both land in one object (scored like edges with 0/1 scores), and
-    objects per true object seen."""
+    """Re-ID mAP, edge P/R/F1, the clustering's pairwise P/R/F1, objects per true object
+    and geo error on the cached val batches (SceneEvaluator's figures)."""
     evaluator = SceneEvaluator(model.config.detector.num_classes, classes,
                                model.config.edge_threshold)
-    together: list[SceneEdges] = []
-    n_objects = n_true = 0
     for batch, output in val:
         results = infer_scenes(model, batch, cluster=cluster, output=output)
         for views, r in zip(scene_views(batch), results, strict=True):
@@ -142,18 +143,11 @@ def score(model: GeoGraphModel, val: Cached, classes: list[str], cluster: str,
                                                     g.object_lat, g.object_lon)
             evaluator.add_association(batch, r.scene, views, r.view, r.boxes, r.scores,
                                       edge_scores, object_id, lat, lon)
-            det_object = detection_objects(batch, views, r.view, r.boxes, r.scores)
-            same_object = (object_id[:, None] == object_id[None, :]).astype(float)
-            together.append(scene_edges(same_object, det_object, r.view))
-            n_objects += len(np.unique(object_id[det_object >= 0]))
-            n_true += len(np.unique(det_object[det_object >= 0]))
     s = evaluator.summary()
-    clusters = edge_prf(together, 0.5)
-    out = {k: s[k] for k in ("reid_map", "edge_precision", "edge_recall", "edge_f1",
-                             "geo_mae_m", "geo_median_m", "geo_matched")}
-    out.update(cluster_precision=clusters.precision, cluster_recall=clusters.recall,
-               cluster_f1=clusters.f1, objects_per_true=n_objects / max(n_true, 1))
-    return out
+    return {k: s[k] for k in ("reid_map", "edge_precision", "edge_recall", "edge_f1",
+                              "cluster_precision", "cluster_recall", "cluster_f1",
+                              "objects_per_true", "geo_mae_m", "geo_median_m",
+                              "geo_matched")}
 
 
 def main() -> None:
@@ -166,8 +160,8 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--scenes-per-batch", type=int, default=2)
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--metadata", nargs="+", default=list(("none", "paper", "relative")),
-                    choices=METADATA_KINDS)
+    ap.add_argument("--variants", nargs="+", default=["none", "paper", "relative"],
+                    help="metadata encodings, each optionally with ,key=value overrides")
     ap.add_argument("--json", type=Path, help="also write the figures here")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
@@ -187,23 +181,27 @@ def main() -> None:
     # The baseline clusters with its own bearing matcher: one row.
     rows.append({"model": "geometry baseline", "cluster": "bearings",
                  **score(reference, val, classes, "cc", geometry=True)})
-    for kind in args.metadata:
+    for name, overrides in map(parse_variant, args.variants):
         torch.manual_seed(args.seed)
-        model = build_model(replace(base, metadata=kind), state)
+        try:
+            config = replace(base, **overrides)  # type: ignore[arg-type]
+        except (TypeError, ValueError) as exc:
+            raise SystemExit(f"--variants {name}: {exc}") from None
+        model = build_model(config, state)
         t = time.perf_counter()
         losses = train_heads(model, train, args.steps, args.lr, args.seed)
         seconds = time.perf_counter() - t
-        print(f"metadata {kind}: {args.steps} steps in {seconds:.0f} s, re-ID loss "
+        print(f"{name}: {args.steps} steps in {seconds:.0f} s, re-ID loss "
               f"{np.mean(losses[:20]):.3f} -> {np.mean(losses[-20:]):.3f}", flush=True)
         for cluster in ("cc", "cannot_link"):
-            rows.append({"model": f"GNN, metadata {kind}", "cluster": cluster,
+            rows.append({"model": f"GNN {name}", "cluster": cluster,
                          "train_s": round(seconds, 1), **score(model, val, classes, cluster)})
 
-    print(f"\n{'model':<24} {'cluster':<12} {'re-ID mAP':>9} {'edge P':>7} {'edge R':>7} "
+    print(f"\n{'model':<40} {'cluster':<12} {'re-ID mAP':>9} {'edge P':>7} {'edge R':>7} "
           f"{'edge F1':>7} {'clust P':>7} {'clust R':>7} {'clust F1':>8} {'obj/true':>8} "
           f"{'geo MAE m':>9} {'median m':>8}")
     for r in rows:
-        print(f"{r['model']:<24} {r['cluster']:<12} {r['reid_map']:>9.3f} "
+        print(f"{r['model']:<40} {r['cluster']:<12} {r['reid_map']:>9.3f} "
               f"{r['edge_precision']:>7.3f} {r['edge_recall']:>7.3f} {r['edge_f1']:>7.3f} "
               f"{r['cluster_precision']:>7.3f} {r['cluster_recall']:>7.3f} "
               f"{r['cluster_f1']:>8.3f} {r['objects_per_true']:>8.2f} "

@@ -208,6 +208,7 @@ def test_perfect_association_scores_one_and_the_geo_error_is_the_shift() -> None
     assert s["det_map"] == pytest.approx(1.0)
     assert s["reid_map"] == pytest.approx(1.0)
     assert s["edge_f1"] == pytest.approx(1.0)
+    assert s["cluster_f1"] == pytest.approx(1.0) and s["objects_per_true"] == 1.0
     # Three objects (one seen in a single view), each 2 m off.
     assert s["geo_matched"] == 3
     assert s["geo_mae_m"] == pytest.approx(2.0, abs=0.02)
@@ -229,3 +230,20 @@ def test_one_wrong_edge_contaminates_both_objects() -> None:
     # Edge P/R/F1 has no contamination rule: one false edge among the predicted ones.
     assert s["edge_recall"] == pytest.approx(1.0)
     assert s["edge_precision"] < 1.0
+
+
+def test_clustering_scores_split_and_merged_objects() -> None:
+    _, _, _, ids, _ = street()
+    same = (ids[:, None] == ids[None, :]).astype(float)
+    singletons = np.arange(len(ids))
+    s = _evaluate_scene(same, singletons)[0].summary()
+    # Every detection its own object: no cross-view pair grouped, recall 0.
+    assert s["cluster_recall"] == 0.0 and s["cluster_f1"] == 0.0
+    assert s["objects_per_true"] == pytest.approx(len(ids) / len(np.unique(ids)))
+    one_object = np.zeros(len(ids), dtype=int)
+    s = _evaluate_scene(same, one_object)[0].summary()
+    # Everything merged: every same-object pair grouped, but so is every other pair.
+    assert s["cluster_recall"] == pytest.approx(1.0) and s["cluster_precision"] < 1.0
+    assert s["objects_per_true"] == pytest.approx(1.0 / len(np.unique(ids)))
+    # The edge scores are the same in all three runs: edge metrics do not see clustering.
+    assert s["edge_f1"] == pytest.approx(1.0)

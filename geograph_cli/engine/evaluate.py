@@ -2,8 +2,9 @@
 
 A SceneEvaluator collects, over a split: every view's detections against its boxes
 (detection mAP@0.5), every scene's edge scores against the instances the detections
-matched (re-ID mAP and edge P/R/F1, metrics.reid), and every predicted object's position
-against the true object it stands for (geo error, haversine metres).
+matched (re-ID mAP and edge P/R/F1, metrics.reid), how the final objects group those
+detections (pairwise clustering P/R/F1), and every predicted object's position against
+the true object it stands for (geo error, haversine metres).
 
 ``evaluate_model`` runs a trained model (and optionally the geometry-only baseline) over
 a split's scenes into SceneEvaluators; ``evaluate_map`` scores a map file's objects
@@ -32,7 +33,7 @@ from geograph_cli.metrics.geo import (
     match_greedy,
     precision_recall_curve,
 )
-from geograph_cli.metrics.reid import SceneEdges, reid_metrics, scene_edges
+from geograph_cli.metrics.reid import SceneEdges, edge_prf, reid_metrics, scene_edges
 
 if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model or map is evaluated
     from geograph_cli.data.index import PreparedDataset
@@ -73,6 +74,10 @@ class SceneEvaluator:
     predictions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     truths: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     edges: list[SceneEdges] = field(default_factory=list)
+    # The clustering as 0/1 edges (1: one object), scored like edges: pairwise P/R/F1.
+    groupings: list[SceneEdges] = field(default_factory=list)
+    n_objects_seen: int = 0  # predicted objects holding a matched detection
+    n_true_seen: int = 0  # true objects with a matched detection
     geo_errors_m: list[float] = field(default_factory=list)
     # (pred_lat, pred_lon, true_lat, true_lon) degrees of each scored object, for plots.
     geo_pairs: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -110,7 +115,17 @@ class SceneEvaluator:
         if len(boxes):
             self.edges.append(scene_edges(edge_scores, det_object, view_of_det,
                                           self.edge_threshold))
+            self._add_grouping(det_object, np.asarray(object_id), view_of_det)
         self._add_positions(det_object, object_id, object_lat, object_lon, truth_latlon)
+
+    def _add_grouping(self, det_object: np.ndarray, object_id: np.ndarray,
+                      view_of_det: np.ndarray) -> None:
+        """Cross-view pairs of detections: same true object vs put in one object."""
+        together = (object_id[:, None] == object_id[None, :]).astype(float)
+        self.groupings.append(scene_edges(together, det_object, view_of_det, 0.5))
+        matched = det_object >= 0
+        self.n_objects_seen += len(np.unique(object_id[matched]))
+        self.n_true_seen += len(np.unique(det_object[matched]))
 
     def _add_positions(self, det_object: np.ndarray, object_id: np.ndarray,
                        object_lat: np.ndarray, object_lon: np.ndarray,
@@ -136,7 +151,8 @@ class SceneEvaluator:
                                    *truth_latlon[inst]))
 
     def summary(self) -> dict[str, float]:
-        """det_map, det_ap_<class>, reid_map, edge_precision/recall/f1, geo error stats."""
+        """det_map, det_ap_<class>, reid_map, edge_precision/recall/f1,
+        cluster_precision/recall/f1, objects_per_true, geo error stats."""
         out: dict[str, float] = {}
         det = evaluate_detections(self.predictions, self.truths, self.num_classes)
         out["det_map"] = float(det.map)
@@ -148,6 +164,12 @@ class SceneEvaluator:
         out["edge_precision"] = float(reid.edges.precision) if reid else float("nan")
         out["edge_recall"] = float(reid.edges.recall) if reid else float("nan")
         out["edge_f1"] = float(reid.edges.f1) if reid else float("nan")
+        grouping = edge_prf(self.groupings, 0.5) if self.groupings else None
+        out["cluster_precision"] = grouping.precision if grouping else float("nan")
+        out["cluster_recall"] = grouping.recall if grouping else float("nan")
+        out["cluster_f1"] = grouping.f1 if grouping else float("nan")
+        out["objects_per_true"] = (self.n_objects_seen / self.n_true_seen
+                                   if self.n_true_seen else float("nan"))
         geo = error_stats(np.asarray(self.geo_errors_m, dtype=float))
         out["geo_mae_m"] = geo.mean_m
         out["geo_median_m"] = geo.median_m

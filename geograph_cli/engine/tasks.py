@@ -113,12 +113,15 @@ class _GeoGraphLossModule(nn.Module):
 class GeoGraphTask(_Task):
     """Stage 'all': detector + GNN + geo net end to end.
 
-    Validated by detection mAP, re-ID mAP and geo error; the best checkpoint maximises
-    the mean of detection and re-ID mAP.
+    Validated by detection mAP, re-ID mAP, clustering and geo error; the best checkpoint
+    maximises the mean of detection mAP and the clustering's pairwise F1 (how well the
+    final objects group detections across views). Not re-ID mAP: under its contamination
+    rule a model that links nothing scores higher than one that links most views right
+    and a few wrong, so it picked the first epochs of runs that went on to learn.
     """
 
     model_kind = GEOGRAPH_KIND
-    best_metric = "det_reid_mean"
+    best_metric = "det_cluster_mean"
 
     def __init__(self, config: GeoGraphConfig, classes: list[str], weights: str | None = None,
                  load_weights: bool = True, seed: int = 0) -> None:
@@ -155,7 +158,8 @@ class GeoGraphTask(_Task):
                                           r.edge_scores, r.object_id, r.object_lat,
                                           r.object_lon)
         metrics = evaluator.summary()
-        metrics["det_reid_mean"] = float(np.nansum([metrics["det_map"], metrics["reid_map"]])) / 2
+        metrics["det_cluster_mean"] = float(
+            np.nansum([metrics["det_map"], metrics["cluster_f1"]])) / 2
         return metrics
 
 

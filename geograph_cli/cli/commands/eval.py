@@ -64,7 +64,7 @@ def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
     """One row per method, like the paper's Table 1 (plus Table 2's edge P/R/F1)."""
     table = Table(title=title)
     for name in ("method", "views", "det mAP", "re-ID mAP", "edge P", "edge R", "edge F1",
-                 "geo MAE m", "median m", "p90 m", "objects"):
+                 "group F1", "geo MAE m", "median m", "p90 m", "objects"):
         table.add_column(name, justify="left" if name == "method" else "right")
     for key in ("geometry", "appearance", "ours"):
         if key not in methods:
@@ -73,18 +73,21 @@ def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
         label = METHOD_TITLES[key]
         view_text = "all" if views is None else str(views)
         if isinstance(row, str):
-            table.add_row(label, view_text, *([row] + ["-"] * 8))
+            table.add_row(label, view_text, *([row] + ["-"] * 9))
             continue
         table.add_row(label, view_text, _fmt(row["det_map"]), _fmt(row["reid_map"]),
                       _fmt(row["edge_precision"]), _fmt(row["edge_recall"]),
-                      _fmt(row["edge_f1"]), _fmt(row["geo_mae_m"], 2),
+                      _fmt(row["edge_f1"]), _fmt(row.get("cluster_f1", float("nan"))),
+                      _fmt(row["geo_mae_m"], 2),
                       _fmt(row["geo_median_m"], 2), _fmt(row["geo_p90_m"], 2),
                       str(int(row["geo_matched"])))
+    table.caption = ("group F1: cross-view pairs of matched detections that the final objects "
+                     "put together, against the pairs of one true object")
     if "geometry" in methods:
-        table.caption = ("geometry only: GeoGraph's detections clustered by their bearings and "
-                         "flat-ground ranges (no appearance); edge score 0.5 + 0.5q inside a "
-                         "cluster, 0.49q outside, q = exp(-d^2 / 2(5 m)^2) of the detections' "
-                         "ground points")
+        table.caption += ("; geometry only: GeoGraph's detections clustered by their bearings "
+                          "and flat-ground ranges (no appearance); edge score 0.5 + 0.5q inside "
+                          "a cluster, 0.49q outside, q = exp(-d^2 / 2(5 m)^2) of the "
+                          "detections' ground points")
     return table
 
 
