@@ -6,6 +6,7 @@ import json
 
 import cv2
 import pyogrio
+import pytest
 
 from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
 
@@ -18,7 +19,8 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
     res = cli("demo", "--out", out, *TINY_DEMO)
     assert res.code == 0, res.stderr
     # The stages, in order, on stderr; data tables on stdout.
-    for stage in ("synthesising", "training on", "recalibrated", "trained 2 steps", "mapped"):
+    for stage in ("synthesising", "training on", "detector stage: 1 steps", "recalibrated",
+                  "trained 2 steps", "mapped"):
         assert stage in res.stderr, stage
     for text in ("geometry only", "appearance only", "GeoGraph (ours)", "not given",
                  "map map.gpkg vs the truth", "artefacts", "eval.json"):
@@ -26,12 +28,18 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
 
     assert (out / "world" / "synth.json").is_file()
     assert (out / "data" / "index.gpkg").is_file()
+    # Two stages share the two steps: the detector alone, then end to end from it.
+    first = load_checkpoint(resolve_checkpoint(out / "run" / "detector"))
+    assert first.model_kind == "detector" and first.step == 1
     ckpt = load_checkpoint(resolve_checkpoint(out / "run"))
-    assert ckpt.model_kind == "geograph" and ckpt.step == 2
+    assert ckpt.model_kind == "geograph" and ckpt.step == 1
+    assert json.loads((out / "run" / "config.json").read_text())["init_detector"].endswith(
+        "detector")
     layers = set(pyogrio.list_layers(out / "map.gpkg")[:, 0])
     assert "objects" in layers
     payload = json.loads((out / "eval.json").read_text())
     assert payload["train"]["steps"] == 2
+    assert payload["train"]["detector_stage"]["steps"] == 1
     assert {"geometry", "appearance", "ours"} <= set(payload["model"]["methods"])
     assert [t["max_dist_m"] for t in payload["haversine"]["thresholds"]] == [2.0, 4.0, 8.0]
     pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
@@ -83,3 +91,18 @@ def test_batchnorm_recalibration_averages_the_scenes() -> None:
     images = torch.cat([collate_scenes([s]).images for s in scenes])
     # A plain average of the two batch means equals the mean over all four images.
     assert torch.allclose(bn.running_mean, images.mean(dim=(0, 2, 3)), atol=1e-5)
+
+
+def test_stage_budgets_split_time_and_steps() -> None:
+    from geograph_cli.engine.demo import DemoConfig
+
+    (det_s, det_steps), (joint_s, joint_steps) = DemoConfig(minutes=10).stage_budgets()
+    assert det_s == joint_s == 300.0 and det_steps is None and joint_steps is None
+    cfg = DemoConfig(minutes=1, max_steps=10, detector_fraction=0.3)
+    (det_s, det_steps), (joint_s, joint_steps) = cfg.stage_budgets()
+    assert det_s + joint_s == 60.0 and (det_steps, joint_steps) == (3, 7)
+    # Each stage gets at least one step.
+    assert [b[1] for b in DemoConfig(max_steps=2).stage_budgets()] == [1, 1]
+    assert [b[1] for b in DemoConfig(max_steps=1).stage_budgets()] == [1, 1]
+    with pytest.raises(ValueError, match="detector_fraction"):
+        DemoConfig(detector_fraction=1.0)

@@ -1,6 +1,7 @@
 """``geograph demo`` as a library: the whole job on a small synthetic city, in minutes.
 
-synth -> prepare -> group -> train (end to end, bounded wall time, CPU) -> map the test
+synth -> prepare -> group -> train (the detector alone, then end to end from it, in a
+bounded wall time, CPU) -> map the test
 split to a GeoPackage -> eval (the map against the truth, and the model with the
 geometry-only baseline) -> JSON and PNG figures. Every stage calls the library, not a
 subprocess; the artefacts go under one folder:
@@ -8,6 +9,7 @@ subprocess; the artefacts go under one folder:
     OUT/world/        the synthetic city (Pasadena VOC layout + truth CSVs)
     OUT/data/         the prepared index (index.gpkg)
     OUT/run/          the training run (best.pt, last.pt, log.jsonl, config.json)
+    OUT/run/detector/ its first stage, the detector alone
     OUT/map.gpkg      the test split's map (objects, detections, cameras, rays)
     OUT/eval.json     every figure
     OUT/plots/        error histograms, precision/recall curves, error maps (PNG)
@@ -38,7 +40,9 @@ class DemoConfig:
     cameras / width / height / seed: the synthetic city (panoramas, pixels); image_size:
     model input (width, height) pixels, multiples of 128; fpn_* / head_repeats / gnn_hidden:
     model size (Lite0 backbone from the packaged ImageNet weights); minutes: training wall
-    time; max_steps: a step cap as well (tests); scenes_per_batch: scenes per step.
+    time; max_steps: a step cap as well (tests); scenes_per_batch: scenes per step;
+    detector_fraction: the share of both spent on the detector alone before the end-to-end
+    stage starts from it.
     """
 
     cameras: int = 64
@@ -63,6 +67,25 @@ class DemoConfig:
     test_fraction: float = 0.25
     workers: int = 0
     bn_recalibration_scenes: int = 20
+    # From ImageNet, joint training from the first step lets the re-ID loss pull the
+    # backbone before the detector finds trees: test det mAP 0.449 in 7 minutes, against
+    # 0.585 with half the time on the detector first (README, the demo). The README's
+    # evidence runs train the detector first too. Each stage gets at least one step.
+    detector_fraction: float = 0.5
+
+    def __post_init__(self) -> None:
+        if not 0.0 < self.detector_fraction < 1.0:
+            raise ValueError(f"detector_fraction must be in (0, 1), got {self.detector_fraction}")
+
+    def stage_budgets(self) -> tuple[tuple[float, int | None], tuple[float, int | None]]:
+        """(seconds, step cap) of the detector stage and of the end-to-end stage."""
+        total = self.minutes * 60.0
+        det_s = total * self.detector_fraction
+        if self.max_steps is None:
+            return (det_s, None), (total - det_s, None)
+        det_steps = min(max(1, round(self.max_steps * self.detector_fraction)),
+                        self.max_steps - 1) if self.max_steps > 1 else 1
+        return (det_s, det_steps), (total - det_s, max(1, self.max_steps - det_steps))
 
 
 @dataclass
@@ -138,11 +161,12 @@ def recalibrate_batchnorm(model: torch.nn.Module, scenes: SceneDataset, max_scen
 
 
 def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, Any]:
-    """Train GeoGraph end to end on the train split for cfg.minutes -> the train summary."""
+    """Train the detector alone, then GeoGraph end to end from it, on the train split
+    within cfg.minutes -> the train summary (steps and seconds of both stages)."""
 
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.engine.samples import AugmentConfig
-    from geograph_cli.engine.tasks import GeoGraphTask
+    from geograph_cli.engine.tasks import DetectorTask, GeoGraphTask
     from geograph_cli.engine.train import TrainConfig, Trainer, seed_everything
     from geograph_cli.model.config import detector_preset
     from geograph_cli.model.geograph import GeoGraphConfig
@@ -153,12 +177,12 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
     det = replace(det, fpn_channels=cfg.fpn_channels, fpn_cells=cfg.fpn_cells,
                   head_repeats=cfg.head_repeats, pretrained=cfg.pretrained)
     model_cfg = GeoGraphConfig(detector=det, gnn_hidden=cfg.gnn_hidden)
-    train_cfg = TrainConfig(stage="all", epochs=cfg.epochs, max_steps=cfg.max_steps,
-                            time_budget_s=cfg.minutes * 60.0,
-                            scenes_per_batch=cfg.scenes_per_batch, lr=cfg.lr, seed=cfg.seed,
-                            workers=cfg.workers)
-    seed_everything(cfg.seed)
-    task = GeoGraphTask(model_cfg, dataset.classes, seed=cfg.seed)
+    (det_s, det_steps), (joint_s, joint_steps) = cfg.stage_budgets()
+
+    def train_config(stage: str, seconds: float, steps: int | None) -> TrainConfig:
+        return TrainConfig(stage=stage, epochs=cfg.epochs, max_steps=steps,
+                           time_budget_s=seconds, scenes_per_batch=cfg.scenes_per_batch,
+                           lr=cfg.lr, seed=cfg.seed, workers=cfg.workers)
 
     def scenes(split: str, augment: AugmentConfig) -> SceneDataset:
         return SceneDataset(dataset.scenes_in(split), dataset.cameras, dataset.annotations,
@@ -167,22 +191,41 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
 
     train_set = scenes("train", AugmentConfig())
     val_set = scenes("val", AugmentConfig.off())
+    extra = {"classes": list(dataset.classes)}
     log(f"training on {len(train_set)} scenes for {cfg.minutes:g} min "
-        f"({len(val_set)} scenes to validate)")
-    trainer = Trainer(task, train_cfg, train_set, val_set, run, torch.device("cpu"),
-                      extra={"classes": list(dataset.classes)})
+        f"({len(val_set)} scenes to validate): the detector alone for {det_s / 60:.1f} min, "
+        f"then end to end")
+    seed_everything(cfg.seed)
+    det_task = DetectorTask(det, dataset.classes)
+    first = Trainer(det_task, train_config("detector", det_s, det_steps), train_set, val_set,
+                    run / "detector", torch.device("cpu"), extra=extra).fit()
+    log(f"detector stage: {first.steps} steps in {first.seconds:.0f} s, val det mAP "
+        f"{first.metrics.get('val_det_map', float('nan')):.3f}")
+
+    seed_everything(cfg.seed)
+    task = GeoGraphTask(model_cfg, dataset.classes, load_weights=False, seed=cfg.seed)
+    task.model.detector.load_state_dict(det_task.model.state_dict())
+    joint_cfg = train_config("all", joint_s, joint_steps)
+    trainer = Trainer(task, joint_cfg, train_set, val_set, run, torch.device("cpu"),
+                      extra=extra)
     (run / "config.json").write_text(json.dumps(
         {"model_kind": task.model_kind, "model": task.model_config(),
-         "train": train_cfg.to_dict(), "classes": dataset.classes, "data": str(data)}, indent=2))
+         "train": joint_cfg.to_dict(), "classes": dataset.classes, "data": str(data),
+         "init_detector": str(run / "detector")}, indent=2))
     result = trainer.fit()
-    scenes = recalibrate_batchnorm(task.model, scenes("train", AugmentConfig.off()),
-                                   cfg.bn_recalibration_scenes)
-    log(f"recalibrated BatchNorm statistics on {scenes} training scenes")
+    scenes_used = recalibrate_batchnorm(task.model, scenes("train", AugmentConfig.off()),
+                                        cfg.bn_recalibration_scenes)
+    log(f"recalibrated BatchNorm statistics on {scenes_used} training scenes")
     # The demo maps and scores the final weights, with their recalibrated statistics.
     ckpt = trainer.checkpoint(result.metrics)
     save_checkpoint(run / LAST_NAME, ckpt)
     save_checkpoint(run / BEST_NAME, ckpt)
-    return {"epochs": result.epochs, "steps": result.steps, "seconds": round(result.seconds, 1),
+    return {"epochs": result.epochs, "steps": first.steps + result.steps,
+            "seconds": round(first.seconds + result.seconds, 1),
+            "detector_stage": {"epochs": first.epochs, "steps": first.steps,
+                               "seconds": round(first.seconds, 1), "last": first.metrics},
+            "joint_stage": {"epochs": result.epochs, "steps": result.steps,
+                            "seconds": round(result.seconds, 1)},
             "last": result.metrics, "best": result.best}
 
 
