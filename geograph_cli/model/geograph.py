@@ -79,8 +79,7 @@ class GeoGraphConfig:
     max_*: the training graph's node budget (graph.NodeCaps);
     *_weight: loss weights; edge_focal_*: the edge focal loss, by default alpha 0.5 and
     gamma 0 (balanced cross-entropy): its probabilities are calibrated, so the 0.5
-    threshold means "more likely the same object than not"; with gamma 2 the val edge
-    scores sat on either side of 0.5 from one run to the next (README, end to end);
+    threshold means "more likely the same object than not" (README, the model);
     geo_hidden / geo_scale_m: geo net width and the unit (metres) of its output and loss;
     cluster / edge_threshold: how inference turns edge scores into objects.
     """

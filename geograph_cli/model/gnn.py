@@ -51,8 +51,7 @@ class DenseGNN(nn.Module):
     residual: every layer after the first adds its output to its input
     (x <- x + dropout(relu(conv(x)))). Without it three plain ReLU layers at PyTorch's
     default init shrink the node embeddings several-fold, and the edge head trained on
-    frozen detector features stayed near chance for hundreds of steps (pair ranking AUC
-    0.73 against 0.98 with the skips, 300 steps; README, end to end).
+    frozen detector features linked nothing after 300 steps (README, Table 2).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int = 128, num_layers: int = 3,
