@@ -118,6 +118,31 @@ def test_model_with_baselines_json_and_plots(cli, tiny, tmp_path) -> None:
         assert cv2.imread(str(tmp_path / "p" / name)) is not None, name
 
 
+def test_edge_threshold_reaches_the_clustering(cli, tiny, tmp_path) -> None:
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.engine.evaluate import load_geograph_model, split_scenes
+    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.model.geograph import infer_scenes
+
+    out = tmp_path / "t.json"
+    res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--score-thr", "0.05",
+              "--edge-thr", "0.2", "--json", out)
+    assert res.code == 0, res.stderr
+    assert json.loads(out.read_text())["model"]["edge_thr"] == 0.2
+    loaded = load_geograph_model(tiny["run"])
+    data = PreparedDataset.open(tiny["data"])
+    scenes = SceneDataset(split_scenes(data, "test"), data.cameras, data.annotations,
+                          data.image_path, loaded.classes, loaded.config.detector.image_size,
+                          AugmentConfig.off())
+    batch = collate_scenes([scenes[0]])
+    low, high = (infer_scenes(loaded.model, batch, score_thr=0.01, edge_thr=t)[0]
+                 for t in (0.01, 0.99))
+    assert len(low.view) == len(high.view) > 1
+    # Cannot-link merges in the same order whatever the threshold; a lower one merges on.
+    assert low.num_objects <= high.num_objects
+    assert high.num_objects == len(high.view) or float(high.edge_scores.max()) >= 0.99
+
+
 def test_views_cut_scenes_and_appearance_model_row(cli, tiny, tmp_path) -> None:
     res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--views", "2",
               "--appearance-model", tiny["run"], "--cluster", "cc", "--json", tmp_path / "v.json")
@@ -164,6 +189,8 @@ def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
         (["--model", "RUN", "--data", "DATA", "--cluster", "single"], "--cluster"),
         (["--model", "RUN", "--data", "DATA", "--views", "0"], "--views"),
         (["--model", "RUN", "--data", "DATA", "--score-thr", "1.5"], "--score-thr"),
+        (["--model", "RUN", "--data", "DATA", "--edge-thr", "1.0"], "--edge-thr"),
+        (["--haversine", "MAP", "--truth", "DATA", "--edge-thr", "0.6"], "--edge-thr"),
         (["--haversine", "MAP", "--truth", "DATA", "--max-dist", "-1"], "--max-dist"),
         (["--haversine", "MAP", "--truth", "DATA", "--baselines"], "--baselines"),
         (["--model", "nowhere/", "--data", "DATA"], "nowhere"),

@@ -400,13 +400,15 @@ class ModelEvaluation:
 def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | None,
                    views: int | None = None, score_thr: float = 0.3,
                    cluster: str | None = None, scenes_per_batch: int = 2,
+                   edge_thr: float | None = None,
                    geometry: bool = False, progress: Callable[[int, int], None] | None = None
                    ) -> ModelEvaluation:
     """Run a model on a split's scenes (each cut to its first ``views`` images) and score it.
 
     Detection mAP uses every decoded detection (the whole score range); re-ID and geo error
     use the detections kept at score_thr, clustered with ``cluster`` ('cc' | 'cannot_link',
-    default the model's). With geometry, the geometry-only baseline (engine.baselines)
+    default the model's) at edge score ``edge_thr`` (default the model's), which is also
+    the re-ID metrics' threshold. With geometry, the geometry-only baseline (engine.baselines)
     re-associates the same detections from bearings alone and is scored beside it.
     """
     import torch
@@ -429,8 +431,9 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
     loader = torch.utils.data.DataLoader(data, batch_size=scenes_per_batch, shuffle=False,
                                          num_workers=0, collate_fn=collate_scenes)
     names = ["ours"] + (["geometry"] if geometry else [])
-    evaluators = {n: SceneEvaluator(cfg.detector.num_classes, loaded.classes,
-                                    cfg.edge_threshold) for n in names}
+    edge_thr = cfg.edge_threshold if edge_thr is None else edge_thr
+    evaluators = {n: SceneEvaluator(cfg.detector.num_classes, loaded.classes, edge_thr)
+                  for n in names}
     decoder = DetectionDecoder(cfg.detector)
     seen_images: set[str] = set()
     done = n_views = 0
@@ -441,7 +444,8 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
             n_views += batch.num_views
             _add_unseen_detections(evaluators["ours"], batch,
                                    decoder(model.detector(batch.images)), seen_images)
-            results = infer_scenes(model, batch, score_thr=score_thr, cluster=cluster)
+            results = infer_scenes(model, batch, score_thr=score_thr, edge_thr=edge_thr,
+                                   cluster=cluster)
             for scene_views_, r in zip(scene_views(batch), results, strict=True):
                 evaluators["ours"].add_association(
                     batch, r.scene, scene_views_, r.view, r.boxes, r.scores, r.edge_scores,

@@ -169,7 +169,8 @@ def _progress_evaluate(loaded: LoadedModel, dataset: Any, label: str, **kwargs: 
 
 def run_model(model: Path, data: Path, split: str | None, views: int | None,
               score_thr: float, cluster: str | None, baselines: bool,
-              appearance_model: Path | None, scenes_per_batch: int = 2
+              appearance_model: Path | None, scenes_per_batch: int = 2,
+              edge_thr: float | None = None
               ) -> tuple[dict[str, ModelEvaluation], dict[str, dict[str, float] | str],
                          list[str]]:
     """Evaluate the model (and baselines) -> runs by method, summaries by method, classes."""
@@ -179,7 +180,7 @@ def run_model(model: Path, data: Path, split: str | None, views: int | None,
     dataset = PreparedDataset.open(data)
     loaded = load_geograph_model(model)
     common = {"split": split, "views": views, "score_thr": score_thr, "cluster": cluster,
-              "scenes_per_batch": scenes_per_batch}
+              "scenes_per_batch": scenes_per_batch, "edge_thr": edge_thr}
     ours = _progress_evaluate(loaded, dataset, "eval", geometry=baselines, **common)
     runs: dict[str, ModelEvaluation] = {"ours": ours}
     summaries: dict[str, dict[str, float] | str] = {}
@@ -219,6 +220,9 @@ def eval_command(
                                 help="Edge clustering: cannot_link or cc (default: the model's)."),
     score_thr: float = typer.Option(0.3, "--score-thr",
                                     help="Detection score kept for re-ID and geo error."),
+    edge_thr: float = typer.Option(None, "--edge-thr",
+                                   help="Same-object edge threshold for clustering and the "
+                                        "re-ID metrics (default: the model's, 0.5)."),
     baselines: bool = typer.Option(False, "--baselines",
                                    help="Add the geometry-only and appearance-only rows."),
     appearance_model: Path = typer.Option(None, "--appearance-model",
@@ -256,6 +260,10 @@ def eval_command(
         raise UsageError(f"--cluster must be one of {', '.join(CLUSTERS)} (got {cluster!r})")
     if not 0.0 <= score_thr < 1.0:
         raise UsageError(f"--score-thr must lie in [0, 1) (got {score_thr})")
+    if edge_thr is not None and not 0.0 < edge_thr < 1.0:
+        raise UsageError(f"--edge-thr must lie in (0, 1) (got {edge_thr})")
+    if model is None and edge_thr is not None:
+        raise UsageError("--edge-thr needs --model")
     if json_out is not None:
         output_file(json_out, overwrite)
     if plots is not None:
@@ -277,13 +285,14 @@ def eval_command(
             written += haversine_plots(ev, plots)
     if model is not None:
         runs, summaries, classes = run_model(model, data, split_name, views, score_thr, cluster,
-                                             baselines, appearance_model, scenes_per_batch)
+                                             baselines, appearance_model, scenes_per_batch,
+                                             edge_thr)
         print_table(methods_table(summaries, views, f"{model} on split {split}"))
         ours = summaries["ours"]
         if isinstance(ours, dict):
             print_table(class_table(ours, classes))
         payload["model"] = {"run": str(model), "data": str(data), "views": views,
-                            "score_thr": score_thr, "cluster": cluster,
+                            "score_thr": score_thr, "edge_thr": edge_thr, "cluster": cluster,
                             "scenes": runs["ours"].n_scenes, "methods": summaries}
         if plots is not None:
             written += model_plots(runs, plots)
