@@ -83,8 +83,8 @@ class DemoConfig:
         det_s = total * self.detector_fraction
         if self.max_steps is None:
             return (det_s, None), (total - det_s, None)
-        det_steps = min(max(1, round(self.max_steps * self.detector_fraction)),
-                        self.max_steps - 1) if self.max_steps > 1 else 1
+        det_steps = max(1, min(round(self.max_steps * self.detector_fraction),
+                               self.max_steps - 1))
         return (det_s, det_steps), (total - det_s, max(1, self.max_steps - det_steps))
 
 

@@ -77,7 +77,7 @@ def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
             continue
         table.add_row(label, view_text, _fmt(row["det_map"]), _fmt(row["reid_map"]),
                       _fmt(row["edge_precision"]), _fmt(row["edge_recall"]),
-                      _fmt(row["edge_f1"]), _fmt(row.get("cluster_f1", float("nan"))),
+                      _fmt(row["edge_f1"]), _fmt(row["cluster_f1"]),
                       _fmt(row["geo_mae_m"], 2),
                       _fmt(row["geo_median_m"], 2), _fmt(row["geo_p90_m"], 2),
                       str(int(row["geo_matched"])))
