@@ -76,7 +76,7 @@ def make_inputs(root: Path, n_images: int) -> Path:
 def make_checkpoint(path: Path) -> None:
     import torch
 
-    from geograph_cli.engine.checkpoint import Checkpoint, save_checkpoint
+    from geograph_cli.model.checkpoint import Checkpoint, save_checkpoint
     from geograph_cli.model.config import detector_preset
     from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
 

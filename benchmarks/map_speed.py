@@ -30,7 +30,7 @@ def make_checkpoint(path: Path, max_detections: int) -> None:
     """The default cpu-preset GeoGraph model with random weights, as a checkpoint."""
     import torch
 
-    from geograph_cli.engine.checkpoint import Checkpoint, save_checkpoint
+    from geograph_cli.model.checkpoint import Checkpoint, save_checkpoint
     from geograph_cli.model.config import detector_preset
     from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
 

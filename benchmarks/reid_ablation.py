@@ -8,7 +8,7 @@ frozen at the weights of a given run (its outputs are computed once per scene an
 which makes a few hundred steps take a minute instead of an hour). Each model then scores
 the val split with SceneEvaluator (the metrics of `geograph train` and `geograph eval`),
 clustering with connected components (the paper) and with cannot-link; the bearings-only
-geometry baseline (engine.baselines) scores the same detections beside them.
+geometry baseline (evaluation.baselines) scores the same detections beside them.
 
 Freezing the detector isolates the re-identification part; the end-to-end run of the
 README trains everything together. A variant is a metadata encoding, optionally with
@@ -32,12 +32,10 @@ import numpy as np
 import torch
 
 from geograph_cli.data.index import PreparedDataset
-from geograph_cli.engine.baselines import geometry_association
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
-from geograph_cli.engine.evaluate import SceneEvaluator, split_scenes
-from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
-from geograph_cli.engine.tasks import DETECTOR_KIND
+from geograph_cli.evaluation.baselines import geometry_association
+from geograph_cli.evaluation.scene import SceneEvaluator, split_scenes
+from geograph_cli.model.batch import SceneBatch
+from geograph_cli.model.checkpoint import DETECTOR_KIND, load_checkpoint, resolve_checkpoint
 from geograph_cli.model.config import DetectorConfig
 from geograph_cli.model.detector import DetectorOutput
 from geograph_cli.model.geograph import (
@@ -48,6 +46,7 @@ from geograph_cli.model.geograph import (
     scene_views,
 )
 from geograph_cli.model.metadata import METADATA_KINDS
+from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
 Cached = list[tuple[SceneBatch, DetectorOutput]]
 

@@ -1,8 +1,10 @@
 """GeoGraph: map urban objects from street-level imagery.
 
-The package is a library first: ``geograph_cli.geometry``, ``.synth``, ``.data``,
-``.model``, ``.engine``, ``.metrics`` and ``.export`` can be used without the CLI,
-which lives in ``geograph_cli.cli`` and only parses, validates and calls them.
+The package is a library first: ``geograph_cli.geometry``, ``.clustering``, ``.synth``,
+``.data``, ``.model``, ``.metrics``, ``.export``, ``.training``, ``.mapping``,
+``.evaluation``, ``.bearings`` and ``.demo`` can be used without the CLI, which lives in
+``geograph_cli.cli`` and only parses, validates, shows progress and calls them (README,
+"Code map").
 """
 
 __version__ = "0.1.0"

@@ -12,14 +12,13 @@ import torch
 
 from geograph_cli.data.grouping import group_cameras
 from geograph_cli.data.index import PreparedDataset
-from geograph_cli.engine.checkpoint import Checkpoint, save_checkpoint
-from geograph_cli.engine.inference import (
-    DetectChunk,
-    DetectionTable,
-    MapImages,
-    localise_detections,
-)
-from geograph_cli.engine.mapping import MapOptions, MapResult, PartialStore, run_map
+from geograph_cli.mapping.detect import DetectChunk, DetectionTable, MapImages
+from geograph_cli.mapping.localize import localise_detections
+from geograph_cli.mapping.options import MapOptions
+from geograph_cli.mapping.result import MapResult
+from geograph_cli.mapping.run import run_map
+from geograph_cli.mapping.store import PartialStore
+from geograph_cli.model.checkpoint import Checkpoint, save_checkpoint
 from geograph_cli.model.config import detector_preset
 from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
 

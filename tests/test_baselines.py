@@ -4,14 +4,14 @@ from __future__ import annotations
 
 import numpy as np
 
-from geograph_cli.engine.baselines import (
+from geograph_cli.evaluation.baselines import (
     OTHER_OBJECT_CEILING,
     SAME_OBJECT_FLOOR,
     geometry_association,
     ground_proximity,
 )
-from geograph_cli.engine.samples import ViewSample, collate_scenes
 from geograph_cli.geometry import Equirectangular, LocalFrame, haversine_m, local_to_pixel
+from geograph_cli.training.samples import ViewSample, collate_scenes
 
 W, H = 512, 256
 ORIGIN = (34.1478, -118.1445)

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from scipy.spatial import cKDTree
 
-from geograph_cli.engine.bearings import (
+from geograph_cli.bearings.triangulate import (
     NO_OBJECT,
     BearingParams,
     Observations,

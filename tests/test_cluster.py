@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geograph_cli.engine.cluster import (
+from geograph_cli.clustering.scene import (
     cannot_link_clusters,
     cluster_detections,
     connected_component_clusters,

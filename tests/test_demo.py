@@ -8,7 +8,7 @@ import cv2
 import pyogrio
 import pytest
 
-from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
+from geograph_cli.model.checkpoint import load_checkpoint, resolve_checkpoint
 
 TINY_DEMO = ["--cameras", "16", "--image-size", "256x128", "--max-steps", "2",
              "--minutes", "1", "--tiny", "--seed", "3"]
@@ -72,8 +72,8 @@ def test_batchnorm_recalibration_averages_the_scenes() -> None:
     import torch
     from test_baselines import street
 
-    from geograph_cli.engine.demo import recalibrate_batchnorm
-    from geograph_cli.engine.samples import ViewSample, collate_scenes
+    from geograph_cli.demo.run import recalibrate_batchnorm
+    from geograph_cli.training.samples import ViewSample, collate_scenes
 
     batch, *_ = street()
     bn = torch.nn.BatchNorm2d(3, momentum=0.01)
@@ -94,7 +94,7 @@ def test_batchnorm_recalibration_averages_the_scenes() -> None:
 
 
 def test_stage_budgets_split_time_and_steps() -> None:
-    from geograph_cli.engine.demo import DemoConfig
+    from geograph_cli.demo.run import DemoConfig
 
     (det_s, det_steps), (joint_s, joint_steps) = DemoConfig(minutes=10).stage_budgets()
     assert det_s == joint_s == 300.0 and det_steps is None and joint_steps is None

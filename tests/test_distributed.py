@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from geograph_cli.engine.checkpoint import LAST_NAME, load_checkpoint
+from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint
 
 TINY = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
         "--head-repeats", "1", "--gnn-hidden", "16", "--workers", "0", "--no-pretrained"]

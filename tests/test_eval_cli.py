@@ -12,11 +12,11 @@ import pytest
 import shapely
 
 from geograph_cli.data.index import PreparedDataset
-from geograph_cli.engine.checkpoint import LAST_NAME, Checkpoint, load_checkpoint, save_checkpoint
-from geograph_cli.engine.evaluate import truth_objects
-from geograph_cli.engine.tasks import build_task
+from geograph_cli.evaluation.map import truth_objects
 from geograph_cli.export import objects_layer, write_layers
 from geograph_cli.geometry import LocalFrame
+from geograph_cli.model.checkpoint import LAST_NAME, Checkpoint, load_checkpoint, save_checkpoint
+from geograph_cli.training.tasks import build_task
 
 TINY = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
         "--head-repeats", "1", "--gnn-hidden", "16", "--workers", "0", "--no-pretrained"]
@@ -120,16 +120,16 @@ def test_model_with_baselines_json_and_plots(cli, tiny, tmp_path) -> None:
 
 def test_edge_threshold_reaches_the_clustering(cli, tiny, tmp_path) -> None:
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.evaluate import load_geograph_model, split_scenes
-    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.evaluation.scene import load_eval_model, split_scenes
     from geograph_cli.model.geograph import infer_scenes
+    from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
     out = tmp_path / "t.json"
     res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--score-thr", "0.05",
               "--edge-thr", "0.2", "--json", out)
     assert res.code == 0, res.stderr
     assert json.loads(out.read_text())["model"]["edge_thr"] == 0.2
-    loaded = load_geograph_model(tiny["run"])
+    loaded = load_eval_model(tiny["run"])
     data = PreparedDataset.open(tiny["data"])
     scenes = SceneDataset(split_scenes(data, "test"), data.cameras, data.annotations,
                           data.image_path, loaded.classes, loaded.config.detector.image_size,
@@ -219,13 +219,13 @@ def test_existing_json_needs_overwrite(cli, tiny, tmp_path) -> None:
 def test_shared_images_count_once_for_detection_map(tiny) -> None:
     from dataclasses import replace
 
-    from geograph_cli.engine.evaluate import evaluate_model, load_geograph_model
+    from geograph_cli.evaluation.scene import evaluate_model, load_eval_model
 
     dataset = PreparedDataset.open(tiny["data"])
     test_scenes = dataset.scenes_in("test")
     # Every test scene twice: scene-level figures double, image-level ones do not.
     doubled = replace(dataset, scenes=list(dataset.scenes) + test_scenes)
-    ev = evaluate_model(load_geograph_model(tiny["run"]), doubled, "test", views=3,
+    ev = evaluate_model(load_eval_model(tiny["run"]), doubled, "test", views=3,
                         score_thr=0.0, geometry=True)
     n_images = len({i for s in test_scenes for i in s.image_ids[:3]})
     ours = ev.evaluators["ours"]

@@ -12,16 +12,15 @@ from test_baselines import ORIGIN, street
 
 from geograph_cli.data.index import PreparedDataset
 from geograph_cli.data.records import AnnotationRecord, CameraRecord, SceneRecord
-from geograph_cli.engine.evaluate import (
+from geograph_cli.errors import DataError
+from geograph_cli.evaluation.map import (
     PredictedObjects,
-    SceneEvaluator,
     TruthObjects,
     evaluate_map,
     read_map_objects,
-    split_scenes,
     truth_objects,
 )
-from geograph_cli.errors import DataError
+from geograph_cli.evaluation.scene import SceneEvaluator, split_scenes
 from geograph_cli.export import objects_layer, write_layers
 from geograph_cli.geometry import LocalFrame
 

@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 import torch
 
-from geograph_cli.engine.batch import SceneBatch
 from geograph_cli.geometry import Equirectangular, Pinhole
+from geograph_cli.model.batch import SceneBatch
 from geograph_cli.model.config import BackboneConfig, DetectorConfig
 from geograph_cli.model.geograph import (
     GeoGraphConfig,

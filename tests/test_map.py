@@ -9,18 +9,18 @@ import numpy as np
 import pytest
 from map_fixtures import TruthRun, synth_data, tiny_model
 
-from geograph_cli.engine.inference import (
+from geograph_cli.errors import DataError
+from geograph_cli.geometry import LocalFrame, haversine_m
+from geograph_cli.mapping.associate import ModelEdgeScorer, associate_scene, scene_detections
+from geograph_cli.mapping.detect import (
     BatchDetector,
     DetectionTable,
     MapImages,
-    ModelEdgeScorer,
     detect_images,
-    localise_detections,
     read_model_input,
 )
-from geograph_cli.engine.mapping import associate_scene, map_frame, scene_detections
-from geograph_cli.errors import DataError
-from geograph_cli.geometry import LocalFrame, haversine_m
+from geograph_cli.mapping.localize import localise_detections
+from geograph_cli.mapping.run import map_frame
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -87,8 +87,8 @@ def test_cached_features_reproduce_the_models_own_scene_inference(street) -> Non
     """Stage A + B on cached float16 features give the edge scores and positions that
     infer_scenes computes from the whole detector output."""
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
     from geograph_cli.model.geograph import infer_scenes
+    from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
     data = PreparedDataset.open(street)
     scene = data.scenes[0]

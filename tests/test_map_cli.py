@@ -12,7 +12,7 @@ import pytest
 import torch
 from map_fixtures import save_tiny_checkpoint, synth_data, tiny_model
 
-from geograph_cli.engine.mapping import partial_dir
+from geograph_cli.mapping.store import partial_dir
 
 TINY_TRAIN = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
               "--head-repeats", "1", "--gnn-hidden", "16", "--workers", "0", "--no-pretrained"]

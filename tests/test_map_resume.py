@@ -11,9 +11,9 @@ import numpy as np
 import pytest
 from map_fixtures import TruthRun, save_tiny_checkpoint, synth_data, tiny_model
 
-from geograph_cli.engine import mapping
-from geograph_cli.engine.mapping import PartialStore, partial_dir
 from geograph_cli.errors import UsageError
+from geograph_cli.mapping import associate, options
+from geograph_cli.mapping.store import PartialStore, partial_dir
 
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
@@ -66,7 +66,7 @@ def test_cli_resume_after_a_crash_matches_an_uninterrupted_run(cli, street, tmp_
     assert cli("map", street, "--out", whole, *common).code == 0
 
     out = tmp_path / "m.gpkg"
-    real = mapping.associate_scene
+    real = associate.associate_scene
     calls = {"n": 0}
 
     def crash_after_three(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
@@ -75,9 +75,9 @@ def test_cli_resume_after_a_crash_matches_an_uninterrupted_run(cli, street, tmp_
             raise RuntimeError("disk on fire")
         return real(*args, **kwargs)
 
-    monkeypatch.setattr(mapping, "associate_scene", crash_after_three)
+    monkeypatch.setattr(associate, "associate_scene", crash_after_three)
     # One scene per stored chunk, so the crash leaves three finished scenes on disk.
-    monkeypatch.setattr(mapping, "MapOptions", functools.partial(mapping.MapOptions,
+    monkeypatch.setattr(options, "MapOptions", functools.partial(options.MapOptions,
                                                                  scene_batch=1))
     with pytest.raises(RuntimeError, match="disk on fire"):
         cli("map", street, "--out", out, *common)
@@ -93,7 +93,7 @@ def test_cli_resume_after_a_crash_matches_an_uninterrupted_run(cli, street, tmp_
     res = cli("map", street, "--out", out, "--resume", *common, "--merge-radius", "3")
     assert res.code == 2 and "options" in res.stderr
 
-    monkeypatch.setattr(mapping, "associate_scene", real)
+    monkeypatch.setattr(associate, "associate_scene", real)
     res = cli("map", street, "--out", out, "--resume", *common)
     assert res.code == 0, res.stderr
     assert not partial.exists()

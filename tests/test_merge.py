@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geograph_cli.engine.merge import fuse_objects, merge_scene_objects, view_covariance
+from geograph_cli.mapping.merge import fuse_objects, merge_scene_objects, view_covariance
 
 
 def _street(n_cams: int = 12, spacing: float = 10.0, rng_seed: int = 0):

@@ -8,17 +8,17 @@ import cv2
 import numpy as np
 import pytest
 
+from geograph_cli.data.images import read_image_rgb
 from geograph_cli.data.records import NO_INSTANCE, AnnotationRecord, CameraRecord, SceneRecord
-from geograph_cli.engine.samples import (
+from geograph_cli.errors import DataError
+from geograph_cli.geometry import Equirectangular, camera_from_dict, pixel_to_local
+from geograph_cli.training.samples import (
     AugmentConfig,
     SceneDataset,
     collate_scenes,
-    read_image_rgb,
     roll_panorama,
     seam_safe_shift,
 )
-from geograph_cli.errors import DataError
-from geograph_cli.geometry import Equirectangular, camera_from_dict, pixel_to_local
 
 
 def _bearing_of_boxes(camera: dict, heading: float, boxes: np.ndarray) -> np.ndarray:

@@ -8,8 +8,8 @@ from pathlib import Path
 import pytest
 import torch
 
-from geograph_cli.engine.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint
-from geograph_cli.engine.tasks import build_task
+from geograph_cli.model.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint
+from geograph_cli.training.tasks import build_task
 
 TINY = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
         "--head-repeats", "1", "--gnn-hidden", "16", "--workers", "0", "--no-pretrained"]

@@ -14,11 +14,11 @@ import torch
 from torch import nn
 
 from geograph_cli.data.records import AnnotationRecord, CameraRecord, SceneRecord
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint
-from geograph_cli.engine.samples import AugmentConfig, SceneDataset
-from geograph_cli.engine.train import TrainConfig, Trainer
 from geograph_cli.geometry import Equirectangular
+from geograph_cli.model.batch import SceneBatch
+from geograph_cli.model.checkpoint import BEST_NAME, LAST_NAME, load_checkpoint
+from geograph_cli.training.loop import TrainConfig, Trainer
+from geograph_cli.training.samples import AugmentConfig, SceneDataset
 
 
 class BoxCountLoss(nn.Module):
@@ -136,8 +136,8 @@ def test_max_steps_stops_early(tmp_path: Path, toy_data) -> None:
 
 
 def test_checkpoint_errors_name_the_file(tmp_path: Path) -> None:
-    from geograph_cli.engine.checkpoint import resolve_checkpoint
     from geograph_cli.errors import RunError
+    from geograph_cli.model.checkpoint import resolve_checkpoint
 
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"\x00garbage")

@@ -51,3 +51,16 @@ def output_file(path: Path, overwrite: bool) -> None:
         raise UsageError(f"{path} exists (use --overwrite to replace it)")
     if path.is_dir():
         raise UsageError(f"{path} is a folder, not a file")
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    """'1024x512' (width x height) -> (height, width); UsageError if malformed."""
+    try:
+        w, h = (int(v) for v in text.lower().split("x"))
+    except ValueError:
+        raise UsageError(f"--image-size must look like 1024x512 (width x height), got {text!r}"
+                         ) from None
+    if w % 128 or h % 128 or w <= 0 or h <= 0:
+        raise UsageError(f"--image-size {text}: width and height must be positive multiples "
+                         "of 128")
+    return h, w

@@ -1,11 +1,12 @@
 """Camera models, flat-ground projection, geodesy and ray triangulation.
 
-Conventions (shared by every module, see DESIGN.md):
+Conventions (shared by every module; the README's "Conventions"):
 - heading and azimuth: degrees clockwise from true north;
 - equirectangular W x H: column W/2 looks along the heading, column x has azimuth
   heading + (x / W - 0.5) * 360; row y has tilt (H/2 - y) * 180 / H degrees (up positive);
 - pinhole: principal point at the centre, azimuth = heading + atan((x - cx) / f),
-  tilt = atan((cy - y) / f);
+  tilt = atan((cy - y) / sqrt(f^2 + (x - cx)^2)), the tilt of the ray through the pixel
+  (atan((cy - y) / f) on the centre column);
 - an object's ground point is the bottom centre of its box; flat ground at camera height
   below the camera; metric work in a local east/north frame in metres.
 """

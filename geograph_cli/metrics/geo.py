@@ -29,6 +29,7 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from geograph_cli.geometry import LocalFrame, haversine_m
+from geograph_cli.metrics.curves import average_precision
 
 TP, FP, IGNORED = 1, 0, -1
 
@@ -273,19 +274,6 @@ def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarr
                       int(np.sum(at_max.true_difficult)))
 
 
-def average_precision(precision: np.ndarray, recall: np.ndarray) -> float:
-    """All-point interpolated area under a precision/recall curve (recall ascending).
-
-    Precision is replaced by its running maximum from the right (the VOC 2010+ rule), and
-    summed over each step in recall starting from recall 0.
-    """
-    if len(precision) == 0:
-        return 0.0
-    p = np.maximum.accumulate(np.asarray(precision, dtype=float)[::-1])[::-1]
-    r = np.concatenate([[0.0], np.asarray(recall, dtype=float)])
-    return float(np.sum(np.diff(r) * p))
-
-
 def precision_recall_curve(matching: Matching, pred_score: np.ndarray) -> PRCurve:
     """Precision/recall as the score threshold falls, for one matching (ignored skipped)."""
     pred_score = _as_1d("pred_score", pred_score)
@@ -298,4 +286,4 @@ def precision_recall_curve(matching: Matching, pred_score: np.ndarray) -> PRCurv
     n_pos = int(np.sum(~matching.true_difficult))
     precision = tp / np.maximum(tp + fp, 1)
     recall = tp / n_pos if n_pos > 0 else np.zeros(len(tp))
-    return PRCurve(scores, precision, recall, average_precision(precision, recall))
+    return PRCurve(scores, precision, recall, average_precision(recall, precision))

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geograph_cli.metrics.geo import average_precision
+from geograph_cli.metrics.curves import average_precision
 
 
 @dataclass(frozen=True)
@@ -135,7 +135,7 @@ def ranked_average_precision(scores: np.ndarray, is_tp: np.ndarray, n_positive: 
     tp_at = tp[cut]
     precision = tp_at / (cut + 1)
     recall = tp_at / n_positive
-    return average_precision(precision, recall)
+    return average_precision(recall, precision)
 
 
 def _pool(scenes: Sequence[SceneEdges]) -> tuple[np.ndarray, np.ndarray, np.ndarray, int]:

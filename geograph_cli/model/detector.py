@@ -228,10 +228,6 @@ def decode_detections(output: DetectorOutput, config: DetectorConfig,
     return DetectionDecoder(config, **options)(output)  # type: ignore[arg-type]
 
 
-def count_parameters(model: nn.Module) -> int:
-    return sum(p.numel() for p in model.parameters())
-
-
 def build_detector(config: DetectorConfig, weights: str | Path | None = None) -> EfficientDetNet:
     """EfficientDetNet(config), with ImageNet backbone weights when config.pretrained.
 
@@ -239,11 +235,18 @@ def build_detector(config: DetectorConfig, weights: str | Path | None = None) ->
     backbones stay randomly initialised, with a logged warning).
     """
     model = EfficientDetNet(config)
-    if config.pretrained:
-        load_pretrained_backbone(model.backbone, weights)
-    else:
-        log.info("detector built with a randomly initialised %s backbone", config.backbone.name)
+    load_backbone_weights(model, config, weights)
     return model
+
+
+def load_backbone_weights(detector: EfficientDetNet, config: DetectorConfig,
+                          weights: str | Path | None = None) -> None:
+    """ImageNet weights into detector's backbone when config.pretrained (see build_detector);
+    otherwise it stays randomly initialised (logged)."""
+    if config.pretrained:
+        load_pretrained_backbone(detector.backbone, weights)
+    else:
+        log.info("randomly initialised %s backbone", config.backbone.name)
 
 
 def fuse_for_inference(model: EfficientDetNet) -> EfficientDetNet:

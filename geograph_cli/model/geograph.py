@@ -19,9 +19,9 @@ import numpy as np
 import torch
 from torch import nn
 
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.cluster import CLUSTER_METHODS, cluster_detections
+from geograph_cli.clustering.scene import CLUSTER_METHODS, cluster_detections
 from geograph_cli.geometry import LocalFrame
+from geograph_cli.model.batch import SceneBatch
 from geograph_cli.model.boxes import clip_boxes
 from geograph_cli.model.config import DetectorConfig
 from geograph_cli.model.detector import (

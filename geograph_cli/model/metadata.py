@@ -14,9 +14,9 @@ Two node encodings (``GeoGraphConfig.metadata``):
   positions, which the paper's encoding leaves the GNN to work out. 5 values.
 - ``'none'``: no metadata (Table 2's first row). 0 values.
 
-The projection follows ``geometry.pixel_to_local`` (DESIGN.md conventions) but clamps the
-depression angle below at ``min_depression_deg`` so rays at or above the horizon give a
-finite, far range instead of NaN, and gradients stay bounded.
+The projection follows ``geometry.pixel_to_local`` (the geometry package's conventions) but
+clamps the depression angle below at ``min_depression_deg``, so rays at or above the
+horizon give a finite, far range instead of NaN and gradients stay bounded.
 """
 
 from __future__ import annotations

@@ -50,7 +50,9 @@ class SynthSummary:
 def generate_city(config: SynthConfig, out_dir: Path | str,
                   progress: ProgressCallback | None = None, overwrite: bool = False
                   ) -> SynthSummary:
-    """Build the city of `config` and write it to out_dir (see briefs/layout.md).
+    """Build the city of `config` and write it to out_dir: images, annotations (Pasadena
+    VOC for panoramas, COCO for dashcam frames), truth/objects.csv, truth/cameras.csv and
+    synth.json; progress(done, total) after each image.
 
     Raises UsageError if out_dir is a file, or a non-empty folder without overwrite;
     RunError if the finished folder cannot be moved into place.

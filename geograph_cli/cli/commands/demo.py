@@ -7,16 +7,10 @@ from pathlib import Path
 import typer
 from rich.table import Table
 
-from geograph_cli.cli.commands.eval import (
-    haversine_plots,
-    map_table,
-    methods_table,
-    model_plots,
-    print_table,
-)
-from geograph_cli.cli.commands.train import parse_size
 from geograph_cli.cli.console import info, warn
-from geograph_cli.cli.validate import output_dir, positive
+from geograph_cli.cli.figures import haversine_plots, model_plots
+from geograph_cli.cli.tables import map_table, methods_table, print_table
+from geograph_cli.cli.validate import output_dir, parse_size, positive
 from geograph_cli.errors import UsageError
 from geograph_cli.export.jsonfile import write_json
 
@@ -52,7 +46,7 @@ def demo(
     """The whole job on an embedded synthetic city, on the CPU, in a few minutes."""
     from dataclasses import replace
 
-    from geograph_cli.engine.demo import DemoConfig, demo_payload, run_demo
+    from geograph_cli.demo.run import DemoConfig, demo_payload, run_demo
 
     cfg = DemoConfig(seed=seed)
     if minutes is not None:

@@ -2,60 +2,19 @@
 
 from __future__ import annotations
 
-import time
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 import typer
-from rich.progress import (
-    BarColumn,
-    MofNCompleteColumn,
-    Progress,
-    ProgressColumn,
-    Task,
-    TextColumn,
-    TimeElapsedColumn,
-    TimeRemainingColumn,
-)
-from rich.table import Table
-from rich.text import Text
 
-from geograph_cli.cli.console import info, stderr, stdout, warn
+from geograph_cli.cli.console import info, stdout, warn
+from geograph_cli.cli.progress import ImageBar
+from geograph_cli.cli.tables import map_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
+from geograph_cli.clustering.scene import CLUSTER_METHODS
 from geograph_cli.errors import UsageError
 
-if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
-    from geograph_cli.engine.mapping import MapStats
-
 DEVICES = ("auto", "cpu", "cuda")
-CLUSTERS = ("cannot_link", "cc")
 MAX_REPEATED_WARNINGS = 20
-
-
-class _RateColumn(ProgressColumn):
-    """Images per second of a task."""
-
-    def render(self, task: Task) -> Text:
-        speed = task.finished_speed or task.speed
-        return Text("-- img/s" if speed is None else f"{speed:.2f} img/s")
-
-
-class ImageBar:
-    """Images done, images/s and ETA on stderr (off when stderr is not a terminal)."""
-
-    def __init__(self, total: int, description: str) -> None:
-        self.progress = Progress(
-            TextColumn("[bold]{task.description}"), BarColumn(), MofNCompleteColumn(),
-            _RateColumn(), TimeElapsedColumn(), TimeRemainingColumn(), console=stderr,
-            disable=not stderr.is_terminal)
-        self.task = self.progress.add_task(description, total=total)
-        self.progress.start()
-
-    def advance(self, count: int) -> None:
-        self.progress.update(self.task, advance=count)
-
-    def close(self) -> None:
-        self.progress.stop()
 
 
 class _Warnings:
@@ -77,32 +36,6 @@ class _Warnings:
                 warn(f"{count - MAX_REPEATED_WARNINGS} more like '{kind}'")
 
 
-def summary_table(stats: MapStats, out_files: list[Path]) -> Table:
-    """The run's counts and the time spent per stage."""
-    table = Table(title="geograph map")
-    table.add_column("item")
-    table.add_column("value", justify="right")
-    table.add_row("images", str(stats.images))
-    table.add_row("images mapped", str(stats.mapped_images))
-    for reason, count in sorted(stats.skipped.items()):
-        table.add_row(f"skipped: {reason}", str(count))
-    table.add_row("scenes", str(stats.scenes))
-    if stats.single_view_scenes:
-        table.add_row("scenes of one image", str(stats.single_view_scenes))
-    table.add_row("detections", str(stats.detections))
-    table.add_row("objects", str(stats.objects))
-    table.add_row("mean views per object",
-                  "-" if stats.objects == 0 else f"{stats.mean_views:.2f}")
-    total = sum(stats.seconds.values())
-    for stage, seconds in stats.seconds.items():
-        table.add_row(f"time: {stage}", f"{seconds:.1f} s")
-    if total > 0 and stats.mapped_images:
-        table.add_row("images per second", f"{stats.mapped_images / total:.2f}")
-    for path in out_files:
-        table.add_row("wrote", str(path))
-    return table
-
-
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
               limit: int | None, merge_radius: float, cluster: str | None, device: str) -> None:
@@ -117,8 +50,8 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
             positive(name, value)
     if not merge_radius >= 0:
         raise UsageError(f"--merge-radius must not be negative (got {merge_radius})")
-    if cluster is not None and cluster not in CLUSTERS:
-        raise UsageError(f"--cluster must be one of {', '.join(CLUSTERS)} (got {cluster!r})")
+    if cluster is not None and cluster not in CLUSTER_METHODS:
+        raise UsageError(f"--cluster must be one of {', '.join(CLUSTER_METHODS)} (got {cluster!r})")
     if device not in DEVICES:
         raise UsageError(f"--device must be one of {', '.join(DEVICES)} (got {device!r})")
     if out.suffix.lower() not in (".gpkg", ".geojson"):
@@ -128,8 +61,8 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
 
 def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -> None:
     """Existing outputs without --overwrite, or partial results without --resume: exit 2."""
-    from geograph_cli.engine.mapping import partial_dir
     from geograph_cli.export.vector import layer_paths
+    from geograph_cli.mapping.store import partial_dir
 
     names = ["objects", "detections", "cameras", "rays"]
     for target in sorted(set(layer_paths(out, names, all_layers).values())):
@@ -181,76 +114,53 @@ def map_command(
     existing_path("SRC", src)
     _check_targets(out, all_layers, overwrite, resume)
 
-    from geograph_cli.engine import inference as inf
-    from geograph_cli.engine import mapping as mp
-    from geograph_cli.engine.train import DistributedContext, pick_device
-    from geograph_cli.export.vector import write_layers
+    from geograph_cli.mapping import options as map_options
+    from geograph_cli.mapping.run import MapProgress, map_run
+    from geograph_cli.mapping.store import partial_dir
 
-    dev = pick_device(device, DistributedContext())
-    loaded = inf.load_map_model(model, dev)  # checkpoint problems stop here, before any work
-    cfg = loaded.model.config
-    keep_labels = mp.check_classes(class_names, loaded.classes)
-    options = mp.MapOptions(
-        batch_size=batch_size, workers=workers, score_thr=score_thr,
-        edge_thr=cfg.edge_threshold if edge_thr is None else edge_thr,
-        cluster=cfg.cluster if cluster is None else cluster, merge_radius_m=merge_radius,
-        classes=tuple(class_names) if class_names else None)
-    if dev.type == "cpu":
-        inf.set_cpu_threads()
-
-    stats = mp.MapStats()
+    options = map_options.MapOptions(
+        batch_size=batch_size, workers=workers, score_thr=score_thr, edge_thr=edge_thr,
+        cluster=cluster, merge_radius_m=merge_radius,
+        classes=tuple(class_names) if class_names else None, split=split, limit=limit,
+        radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
+        resume=resume, overwrite=overwrite)
     warnings = _Warnings()
-    t0 = time.perf_counter()
-    inputs = mp.read_map_input(src, split, limit, radius, views)
-    for note in inputs.notes:
-        info(f"note: {note}")
-    stats.images = len(inputs.records) + len(inputs.skipped)
-    for item in inputs.skipped:
-        stats.skipped[mp._skip_reason(item.reason)] += 1
-        warnings(f"{item.path}: {item.reason}")
-    mp.require_images(inputs, src)
-    images = inf.MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
-    stats.add_time("read", time.perf_counter() - t0)
 
-    store = mp.PartialStore(mp.partial_dir(out))
-    store.open(mp.run_manifest(loaded.path, images, inputs.scenes, options), resume)
-    detector = inf.BatchDetector(loaded.model, score_thr, 0.5, keep_labels)
-    bar = ImageBar(len(images), "detect")
+    class Shown(MapProgress):
+        bar: ImageBar | None = None
 
-    def detect(indices: list[int]):  # type: ignore[no-untyped-def]
-        return inf.detect_images(detector, images, indices, batch_size, workers,
-                                 options.chunk_images, on_progress=bar.advance,
-                                 timer=stats.add_time)
+        def start(self, total: int, done: int) -> None:
+            self.bar = ImageBar(total, "detect")
+            if done:
+                self.bar.advance(done)
 
-    if resume:
-        bar.advance(sum(len(c.done) for c in store.load_detections()))
+        def advance(self, count: int) -> None:
+            if self.bar is not None:
+                self.bar.advance(count)
+
+        def issue(self, message: str) -> None:
+            warnings(message)
+
+        def note(self, message: str) -> None:
+            info(message)
+
+        def close(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    shown = Shown()
     try:
-        result = mp.run_map(
-            images, inputs.scenes, loaded.classes, detect,
-            lambda table, frame: inf.ModelEdgeScorer(loaded.model, images, table, frame),
-            lambda table, frame: inf.localise_detections(loaded.model, images, table, frame),
-            store, options, cfg.detector.fpn_channels, stats, warnings)
+        run = map_run(src, model, out, options, shown)
     except KeyboardInterrupt:
-        bar.close()
-        warn(f"interrupted: what was done is kept in {store.root}; continue with --resume")
+        shown.close()
+        warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
         raise typer.Exit(130) from None
     finally:
-        bar.close()
-    for message in mp.single_view_messages(
-            [[i for i in s if result.ok_image[i]] for s in inputs.scenes], inputs.scene_names,
-            images):
-        warnings(message)
-
-    t1 = time.perf_counter()
-    written = write_layers(out, mp.map_layers(result), overwrite=overwrite or resume,
-                           all_layers=all_layers)
-    if viz is not None:
-        count = mp.write_map_viz(result, inputs.scenes, inputs.scene_names, viz, warnings)
-        info(f"wrote {count} scene picture(s) to {viz}")
-    stats.add_time("write", time.perf_counter() - t1)
-    store.remove()
+        shown.close()
+    if run.viz_count is not None:
+        info(f"wrote {run.viz_count} scene picture(s) to {viz}")
     warnings.close()
-    stdout.print(summary_table(stats, written))
+    stdout.print(map_summary_table(run.stats, run.written))
 
 
 def register(app: typer.Typer) -> None:

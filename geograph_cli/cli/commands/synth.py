@@ -6,10 +6,10 @@ import math
 from pathlib import Path
 
 import typer
-from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
 from geograph_cli.cli import validate
-from geograph_cli.cli.console import info, stderr
+from geograph_cli.cli.console import info
+from geograph_cli.cli.progress import count_bar
 from geograph_cli.errors import UsageError
 from geograph_cli.synth import KINDS, PANORAMA, SynthConfig, generate_city
 from geograph_cli.synth.config import DEFAULT_SIZES
@@ -107,12 +107,8 @@ def synth(
                          distractor_fraction=distractors, val_fraction=val_fraction,
                          test_fraction=test_fraction, origin=lat_lon, jpeg_quality=quality,
                          max_range_m=max_range)
-    columns = (TextColumn("synth"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
-    with Progress(*columns, console=stderr, transient=True,
-                  disable=not stderr.is_terminal) as bar:
-        task = bar.add_task("images", total=cameras)
-        summary = generate_city(config, out, lambda done, _total: bar.update(task, completed=done),
-                                overwrite=overwrite)
+    with count_bar("synth", total=cameras, eta=True) as update:
+        summary = generate_city(config, out, update, overwrite=overwrite)
     splits = ", ".join(f"{k} {v}" for k, v in summary.split_images.items())
     info(f"wrote {summary.out_dir}: {summary.images} images ({splits}), {summary.objects} "
          f"objects, {summary.annotations} annotations in {summary.seconds:.1f} s")

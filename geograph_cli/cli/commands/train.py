@@ -11,30 +11,17 @@ from typing import TYPE_CHECKING
 import typer
 
 from geograph_cli.cli.console import info, stdout, warn
-from geograph_cli.cli.validate import existing_path, output_dir, positive
+from geograph_cli.cli.validate import existing_path, output_dir, parse_size, positive
 from geograph_cli.errors import DataError, UsageError
 
 if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.samples import SceneDataset
-    from geograph_cli.engine.train import TrainConfig
     from geograph_cli.model.config import DetectorConfig
+    from geograph_cli.training.loop import TrainConfig
+    from geograph_cli.training.samples import SceneDataset
 
 PRESET_NAMES = "cpu, d0 ... d7"
 STAGES = ("all", "detector")
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    """'1024x512' (width x height) -> (height, width); UsageError if malformed."""
-    try:
-        w, h = (int(v) for v in text.lower().split("x"))
-    except ValueError:
-        raise UsageError(f"--image-size must look like 1024x512 (width x height), got {text!r}"
-                         ) from None
-    if w % 128 or h % 128 or w <= 0 or h <= 0:
-        raise UsageError(f"--image-size {text}: width and height must be positive multiples "
-                         "of 128")
-    return h, w
 
 
 def detector_config(preset: str, classes: list[str], image_size: str | None,
@@ -104,19 +91,17 @@ def train(
     """Train on a prepared dataset's train split, validating on val after every epoch."""
     from geograph_cli.cli.progress import loss_bar
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.checkpoint import LAST_NAME, load_checkpoint, resolve_checkpoint
-    from geograph_cli.engine.samples import AugmentConfig
-    from geograph_cli.engine.tasks import DetectorTask, GeoGraphTask, build_task
-    from geograph_cli.engine.train import (
+    from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint, resolve_checkpoint
+    from geograph_cli.model.geograph import GeoGraphConfig
+    from geograph_cli.runtime import (
         DistributedContext,
-        TrainConfig,
-        Trainer,
         close_distributed,
         init_distributed,
         pick_device,
-        seed_everything,
     )
-    from geograph_cli.model.geograph import GeoGraphConfig
+    from geograph_cli.training.loop import TrainConfig, Trainer, seed_everything
+    from geograph_cli.training.samples import AugmentConfig
+    from geograph_cli.training.tasks import DetectorTask, GeoGraphTask, build_task
 
     existing_path("--data", data)
     if stage not in STAGES:
@@ -208,7 +193,7 @@ def train(
 def _datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int]
               ) -> tuple[SceneDataset, SceneDataset]:
     """Train (augmented) and validation scene datasets; DataError without train scenes."""
-    from geograph_cli.engine.samples import AugmentConfig, SceneDataset
+    from geograph_cli.training.samples import AugmentConfig, SceneDataset
 
     train_scenes = dataset.scenes_in(cfg.train_split)
     if not train_scenes:

@@ -9,9 +9,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from geograph_cli.cli.console import info, stdout
-from geograph_cli.cli.validate import existing_path, output_file, positive
-from geograph_cli.engine.bearings import (
+from geograph_cli.bearings.triangulate import (
     NO_OBJECT,
     BearingParams,
     BearingTable,
@@ -20,6 +18,8 @@ from geograph_cli.engine.bearings import (
     read_bearings_csv,
     read_points_csv,
 )
+from geograph_cli.cli.console import info, stdout
+from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.errors import UsageError
 from geograph_cli.export import layer_paths, objects_layer, points_layer, rays_layer, write_layers
 from geograph_cli.export.jsonfile import write_json

@@ -4,7 +4,7 @@ The geometry-only baseline takes the model's detections of one scene and forgets
 appearance: each detection becomes a line of bearing from its camera (the azimuth of the
 box's bottom centre) with a flat-ground range as depth (``geometry.pixel_to_local``, camera
 height from the metadata), the camera id being the image, so two detections of one image
-are never one object. ``engine.bearings.map_bearings_geo`` clusters them by the
+are never one object. ``bearings.triangulate.map_bearings_geo`` clusters them by the
 consistency of their triangulated positions; a detection no multi-view object takes
 becomes a one-view object at its flat-ground point (as the model also outputs one-view
 objects).
@@ -23,9 +23,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.bearings import NO_OBJECT, BearingParams, map_bearings_geo
+from geograph_cli.bearings.triangulate import NO_OBJECT, BearingParams, map_bearings_geo
 from geograph_cli.geometry import box_ground_point, camera_from_dict, pixel_to_local
+from geograph_cli.model.batch import SceneBatch
 
 # Synthetic and Street View poses are off by about 2 m and 2 degrees: a wider bearing
 # sigma than the mapper's default, and the GPS error in the uncertainty. The depth

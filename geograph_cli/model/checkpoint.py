@@ -21,6 +21,8 @@ from geograph_cli.errors import RunError
 CHECKPOINT_FORMAT = 1
 BEST_NAME = "best.pt"
 LAST_NAME = "last.pt"
+DETECTOR_KIND = "detector"  # an EfficientDetNet alone
+GEOGRAPH_KIND = "geograph"  # detector + GNN + geo net
 
 
 @dataclass

@@ -26,16 +26,17 @@ import torch.distributed as dist
 from torch import nn
 from torch.utils.data import DataLoader, DistributedSampler, RandomSampler, SequentialSampler
 
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.checkpoint import (
+from geograph_cli.errors import RunError
+from geograph_cli.model.batch import SceneBatch
+from geograph_cli.model.checkpoint import (
     BEST_NAME,
     LAST_NAME,
     Checkpoint,
     load_checkpoint,
     save_checkpoint,
 )
-from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
-from geograph_cli.errors import RunError
+from geograph_cli.runtime import DistributedContext
+from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
 log = logging.getLogger(__name__)
 
@@ -91,40 +92,6 @@ class TrainTask(Protocol):
         ...
 
 
-@dataclass
-class DistributedContext:
-    """Rank and world size; world_size 1 when not launched by torchrun."""
-
-    rank: int = 0
-    world_size: int = 1
-    local_rank: int = 0
-
-    @property
-    def is_main(self) -> bool:
-        return self.rank == 0
-
-    @classmethod
-    def from_env(cls) -> DistributedContext:
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        if world <= 1:
-            return cls()
-        return cls(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
-
-
-def init_distributed(ctx: DistributedContext) -> None:
-    """Join the torchrun process group: nccl on GPUs, gloo on CPU."""
-    if ctx.world_size > 1 and not dist.is_initialized():
-        if torch.cuda.is_available():
-            torch.cuda.set_device(ctx.local_rank)
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
-
-
-def close_distributed() -> None:
-    """Leave the process group, if one was joined."""
-    if dist.is_available() and dist.is_initialized():
-        dist.destroy_process_group()
-
-
 def parameter_fingerprint(model: nn.Module) -> torch.Tensor:
     """A float64 scalar that differs when any weight differs (position-weighted sum)."""
     total = torch.zeros((), dtype=torch.float64)
@@ -144,19 +111,6 @@ def gathered_fingerprints(model: nn.Module, ctx: DistributedContext, device: tor
     everyone = [torch.zeros_like(mine) for _ in range(ctx.world_size)]
     dist.all_gather(everyone, mine)
     return [float(t) for t in everyone]
-
-
-def pick_device(name: str, ctx: DistributedContext) -> torch.device:
-    """'auto' -> cuda (this rank's GPU) when present, else cpu; otherwise as given."""
-    if name == "auto":
-        name = "cuda" if torch.cuda.is_available() else "cpu"
-    if name == "cuda":
-        if not torch.cuda.is_available():
-            raise RunError("--device cuda: no CUDA device is available")
-        return torch.device("cuda", ctx.local_rank)
-    if name != "cpu":
-        raise RunError(f"--device {name}: expected auto, cpu or cuda")
-    return torch.device("cpu")
 
 
 def seed_everything(seed: int) -> None:

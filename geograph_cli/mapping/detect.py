@@ -1,17 +1,19 @@
-"""Batch inference building blocks for ``geograph map``: load a model, detect, score scenes.
+"""Stage A: every image decoded once and run through the detector.
 
-Stage A (``detect_images``) decodes and resizes every image once in DataLoader workers and
-keeps, per kept detection, its boxes, score, label and the node feature at its anchor cell
-(float16). Stage B (``ModelEdgeScorer``) turns a scene's cached detections into node inputs
-exactly as the model was trained (feature || metadata || box / size) and returns the GNN's
-same-object probabilities; ``localise_detections`` gives each detection's refined
-flat-ground position, bearing and camera position in the map's metric frame.
+``MapImages`` holds the run's posed images, (M,) each, with camera dicts at model-input
+size. ``detect_images`` decodes and resizes them in DataLoader workers (``ImageReader``;
+a missing, unreadable or truncated file is a failure naming it, not an exception) and runs
+the BN-folded detector (``BatchDetector``) on batches, keeping per detection its boxes in
+model-input and original pixels (xyxy), score, label and the node feature at its anchor
+cell (float16) in a ``DetectionTable``, yielded in chunks so they can be stored as they
+come. ``cached_scene_batch`` rebuilds the camera part of a SceneBatch from the table's
+images for the later stages.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
@@ -19,58 +21,15 @@ import cv2
 import numpy as np
 import torch
 
+from geograph_cli.data.images import read_image_rgb, scaled_camera, to_tensor_image
 from geograph_cli.data.records import CameraRecord
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
-from geograph_cli.engine.samples import read_image_rgb, scaled_camera, to_tensor_image
-from geograph_cli.errors import DataError, RunError
+from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
+from geograph_cli.model.batch import SceneBatch
 from geograph_cli.model.detector import DetectionDecoder, fuse_for_inference
-from geograph_cli.model.geograph import GeoGraphModel, node_geometry, node_inputs_from_features
-from geograph_cli.model.geonet import refine_positions
+from geograph_cli.model.geograph import GeoGraphModel
 from geograph_cli.model.graph import flatten_pyramid, gather_node_features
 
-# ----------------------------------------------------------------------------- model
-
-@dataclass
-class LoadedModel:
-    """A GeoGraph model ready for inference, its class names and the checkpoint it came from."""
-
-    model: GeoGraphModel
-    classes: list[str]
-    path: Path
-
-
-def load_map_model(source: Path, device: torch.device) -> LoadedModel:
-    """A run folder or .pt -> eval-mode GeoGraphModel on device; RunError naming the file.
-
-    A detector-only checkpoint is refused: mapping needs the GNN and the geo net.
-    """
-    from geograph_cli.engine.tasks import GEOGRAPH_KIND, build_task
-
-    path = resolve_checkpoint(Path(source))
-    ckpt = load_checkpoint(path)
-    if ckpt.model_kind != GEOGRAPH_KIND:
-        raise RunError(f"{path}: a {ckpt.model_kind!r}-only checkpoint; map needs a model "
-                       "trained end to end (geograph train --stage all)")
-    try:
-        task = build_task(ckpt.model_kind, ckpt.model_config, list(ckpt.classes),
-                          load_weights=False)
-        task.model.load_state_dict(ckpt.model_state)
-    except (ValueError, TypeError, KeyError, RuntimeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise RunError(f"{path}: checkpoint does not fit this geograph version ({first})"
-                       ) from None
-    model = task.model
-    assert isinstance(model, GeoGraphModel)
-    classes = list(ckpt.classes) or [f"class{i}" for i in range(model.config.detector.num_classes)]
-    if len(classes) != model.config.detector.num_classes:
-        raise RunError(f"{path}: {len(classes)} class names for "
-                       f"{model.config.detector.num_classes} model classes")
-    return LoadedModel(model.to(device).eval(), classes, path)
-
-
-# ----------------------------------------------------------------------------- images
 
 @dataclass
 class MapImages:
@@ -182,8 +141,6 @@ def image_batches(paths: Sequence[Path], indices: Sequence[int], input_hw: tuple
     yield from loader
 
 
-# ----------------------------------------------------------------------------- stage A
-
 @dataclass
 class DetectionTable:
     """N detections, (N, ...) each: image index, boxes in model-input and original-image
@@ -210,18 +167,23 @@ class DetectionTable:
         """Rows of every part in order."""
         if not parts:
             return cls.empty(feature_dim)
-        return cls(*(np.concatenate([getattr(p, f) for p in parts])
-                     for f in ("image", "boxes_model", "boxes_image", "score", "label",
-                               "features")))
+        return cls(*(np.concatenate([getattr(p, f) for p in parts]) for f in cls.columns()))
+
+    @classmethod
+    def columns(cls) -> tuple[str, ...]:
+        """The field names, in order (each an (N, ...) array)."""
+        return tuple(f.name for f in fields(cls))
+
+    def take(self, rows: np.ndarray) -> DetectionTable:
+        """The rows `rows` (indices or a mask) of every column."""
+        return type(self)(*(getattr(self, f)[rows] for f in self.columns()))
 
     def to_arrays(self, prefix: str = "det_") -> dict[str, np.ndarray]:
-        return {prefix + k: getattr(self, k) for k in
-                ("image", "boxes_model", "boxes_image", "score", "label", "features")}
+        return {prefix + k: getattr(self, k) for k in self.columns()}
 
     @classmethod
     def from_arrays(cls, arrays: Any, prefix: str = "det_") -> DetectionTable:
-        return cls(*(np.asarray(arrays[prefix + k]) for k in
-                     ("image", "boxes_model", "boxes_image", "score", "label", "features")))
+        return cls(*(np.asarray(arrays[prefix + k]) for k in cls.columns()))
 
 
 class BatchDetector:
@@ -314,8 +276,6 @@ def detect_images(detector: BatchDetector, images: MapImages, indices: Sequence[
                           failed)
 
 
-# ----------------------------------------------------------------------------- stage B
-
 def cached_scene_batch(images: MapImages, view_image: np.ndarray, view_scene: np.ndarray,
                        num_scenes: int, frame: LocalFrame, device: torch.device) -> SceneBatch:
     """A SceneBatch of camera data only (no pixels): views are images of the map run.
@@ -342,83 +302,3 @@ def cached_scene_batch(images: MapImages, view_image: np.ndarray, view_scene: np
     )
 
 
-EdgeScorer = Callable[[list[np.ndarray]], list[np.ndarray]]
-"""Scenes' detection indices (n_s,) into the DetectionTable -> (n_s, n_s) probabilities."""
-
-
-class ModelEdgeScorer:
-    """The GNN's edge probabilities for scenes of cached detections."""
-
-    def __init__(self, model: GeoGraphModel, images: MapImages, table: DetectionTable,
-                 frame: LocalFrame) -> None:
-        self.model = model
-        self.images = images
-        self.table = table
-        self.frame = frame
-        self.device = next(model.parameters()).device
-
-    @torch.inference_mode()
-    def __call__(self, scenes: list[np.ndarray]) -> list[np.ndarray]:
-        if not scenes:
-            return []
-        # One batch view per (scene, image) pair that has detections in the scene.
-        view_image, view_scene, node_view = [], [], []
-        for s, dets in enumerate(scenes):
-            imgs, local = np.unique(self.table.image[dets], return_inverse=True)
-            node_view.append(local.reshape(-1) + len(view_image))
-            view_image.extend(imgs.tolist())
-            view_scene.extend([s] * len(imgs))
-        batch = cached_scene_batch(self.images, np.array(view_image, np.int64),
-                                   np.array(view_scene, np.int64), len(scenes), self.frame,
-                                   self.device)
-        all_dets = np.concatenate(scenes)
-        view = torch.as_tensor(np.concatenate(node_view), device=self.device)
-        boxes = torch.as_tensor(self.table.boxes_model[all_dets], device=self.device)
-        feats = torch.as_tensor(self.table.features[all_dets], device=self.device)
-        geometry = node_geometry(self.model, batch, view, boxes)
-        x = node_inputs_from_features(self.model, batch, feats, view, geometry)
-        sizes = [len(d) for d in scenes]
-        logits, _ = self.model.edge_logits(list(torch.split(x, sizes)))
-        probs = torch.sigmoid(logits).double().cpu().numpy()
-        return [probs[s, :n, :n] for s, n in enumerate(sizes)]
-
-
-@dataclass
-class DetectionPlaces:
-    """Per detection (N,): refined (east, north) metres in the map frame, the camera's
-    (east, north), and the absolute bearing of the box's ground point in degrees."""
-
-    pos: np.ndarray
-    cam: np.ndarray
-    bearing_deg: np.ndarray
-
-
-@torch.inference_mode()
-def localise_detections(model: GeoGraphModel, images: MapImages, table: DetectionTable,
-                        frame: LocalFrame, chunk: int = 65536) -> DetectionPlaces:
-    """Flat-ground projection + geo-net refinement of every detection, in chunks."""
-    device = next(model.parameters()).device
-    pos, cam, bearing = [], [], []
-    for start in range(0, len(table), chunk):
-        rows = slice(start, start + chunk)
-        imgs, local = np.unique(table.image[rows], return_inverse=True)
-        batch = cached_scene_batch(images, imgs, np.zeros(len(imgs), np.int64), 1, frame, device)
-        view = torch.as_tensor(local.reshape(-1), device=device)
-        geometry = node_geometry(model, batch, view,
-                                 torch.as_tensor(table.boxes_model[rows], device=device))
-        refined = refine_positions(model.geonet, geometry.cam_local, geometry.ground,
-                                   geometry.boxes_norm, model.config.metric_scale_m)
-        pos.append(refined.double().cpu().numpy())
-        cam.append(geometry.cam_local.double().cpu().numpy())
-        bearing.append(geometry.ground[2].double().cpu().numpy())
-    if not pos:
-        return DetectionPlaces(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
-    return DetectionPlaces(np.concatenate(pos), np.concatenate(cam), np.concatenate(bearing))
-
-
-def set_cpu_threads(threads: int | None = None) -> None:
-    """Use every core for the model's intra-op work (the default may be fewer)."""
-    import os
-
-    count = threads or os.cpu_count() or 1
-    torch.set_num_threads(max(1, count))

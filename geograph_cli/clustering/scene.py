@@ -10,7 +10,7 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
-CLUSTER_METHODS = ("cc", "cannot_link")
+CLUSTER_METHODS = ("cannot_link", "cc")  # the default first
 
 
 def _renumber(labels: np.ndarray) -> np.ndarray:

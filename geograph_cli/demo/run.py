@@ -26,9 +26,10 @@ from typing import Any
 
 import torch
 
-from geograph_cli.engine.checkpoint import BEST_NAME, LAST_NAME, save_checkpoint
-from geograph_cli.engine.evaluate import MapEvaluation, ModelEvaluation
-from geograph_cli.engine.samples import SceneDataset
+from geograph_cli.evaluation.map import MapEvaluation
+from geograph_cli.evaluation.scene import ModelEvaluation
+from geograph_cli.model.checkpoint import BEST_NAME, LAST_NAME, save_checkpoint
+from geograph_cli.training.samples import SceneDataset
 
 Log = Callable[[str], None]
 
@@ -67,10 +68,7 @@ class DemoConfig:
     test_fraction: float = 0.25
     workers: int = 0
     bn_recalibration_scenes: int = 20
-    # From ImageNet, joint training from the first step lets the re-ID loss pull the
-    # backbone before the detector finds trees: test det mAP 0.449 in 7 minutes, against
-    # 0.585 with half the time on the detector first (README, the demo). The README's
-    # evidence runs train the detector first too. Each stage gets at least one step.
+    # The detector alone first (README, "Design"); each stage gets at least one step.
     detector_fraction: float = 0.5
 
     def __post_init__(self) -> None:
@@ -130,14 +128,10 @@ def make_city(out: Path, cfg: DemoConfig) -> tuple[Path, Path]:
 def recalibrate_batchnorm(model: torch.nn.Module, scenes: SceneDataset, max_scenes: int,
                           scenes_per_batch: int = 2) -> int:
     """Re-estimate every BatchNorm's running mean and variance as a plain average over up to
-    max_scenes scenes (forward passes in train mode, no gradients); returns scenes used.
-
-    With the TensorFlow momentum (0.01) the running statistics of the freshly initialised
-    BiFPN and heads need many hundred steps to settle; after a few minutes of training they
-    are still near their initial values and the model in eval mode scores every anchor at the
-    class prior. Recomputing them from the final weights ("precise BN") fixes that.
+    max_scenes scenes (forward passes in train mode, no gradients; README, "Design": why);
+    returns the scenes used. The model's train/eval mode and BN momenta are restored.
     """
-    from geograph_cli.engine.samples import collate_scenes
+    from geograph_cli.training.samples import collate_scenes
 
     norms = [m for m in model.modules() if isinstance(m, torch.nn.modules.batchnorm._BatchNorm)]
     momenta = [m.momentum for m in norms]
@@ -165,11 +159,11 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
     within cfg.minutes -> the train summary (steps and seconds of both stages)."""
 
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.samples import AugmentConfig
-    from geograph_cli.engine.tasks import DetectorTask, GeoGraphTask
-    from geograph_cli.engine.train import TrainConfig, Trainer, seed_everything
     from geograph_cli.model.config import detector_preset
     from geograph_cli.model.geograph import GeoGraphConfig
+    from geograph_cli.training.loop import TrainConfig, Trainer, seed_everything
+    from geograph_cli.training.samples import AugmentConfig
+    from geograph_cli.training.tasks import DetectorTask, GeoGraphTask
 
     dataset = PreparedDataset.open(data)
     width, height = cfg.image_size
@@ -230,47 +224,26 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
 
 
 def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
-    """Map the test split's images with the trained model -> the GeoPackage (H7's engine)."""
+    """Map the test split's images with the trained model -> the GeoPackage (mapping.run)."""
+    from geograph_cli.mapping.options import MapOptions
+    from geograph_cli.mapping.run import MapProgress, map_run
 
-    from geograph_cli.engine import inference as inf
-    from geograph_cli.engine import mapping as mp
-    from geograph_cli.export.vector import write_layers
+    class Logged(MapProgress):
+        def issue(self, message: str) -> None:
+            log(message)
 
-    loaded = inf.load_map_model(run, torch.device("cpu"))
-    cfg = loaded.model.config
-    options = mp.MapOptions(edge_thr=cfg.edge_threshold, cluster=cfg.cluster, workers=0)
-    inputs = mp.read_map_input(data, split="test")
-    mp.require_images(inputs, data)
-    images = inf.MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
-    store = mp.PartialStore(mp.partial_dir(out_map))
-    store.open(mp.run_manifest(loaded.path, images, inputs.scenes, options), False)
-    detector = inf.BatchDetector(loaded.model, options.score_thr, options.nms_iou, None)
-
-    def detect(indices: list[int]):  # type: ignore[no-untyped-def]
-        return inf.detect_images(detector, images, indices, options.batch_size, 0,
-                                 options.chunk_images)
-
-    result = mp.run_map(
-        images, inputs.scenes, loaded.classes, detect,
-        lambda table, frame: inf.ModelEdgeScorer(loaded.model, images, table, frame),
-        lambda table, frame: inf.localise_detections(loaded.model, images, table, frame),
-        store, options, cfg.detector.fpn_channels, mp.MapStats(), log)
-    write_layers(out_map, mp.map_layers(result), overwrite=True)
-    store.remove()
-    log(f"mapped {len(images)} test images: {result.stats.objects} objects")
+    options = MapOptions(workers=0, split="test", device="cpu", all_cores=False,
+                         overwrite=True)
+    done = map_run(data, run, out_map, options, Logged())
+    log(f"mapped {len(done.result.images)} test images: {done.stats.objects} objects")
     return out_map
 
 
 def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     """Every stage on a fresh synthetic city under ``out`` (which must be empty)."""
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.engine.evaluate import (
-        evaluate_map,
-        evaluate_model,
-        load_geograph_model,
-        read_map_objects,
-        truth_objects,
-    )
+    from geograph_cli.evaluation.map import evaluate_map, read_map_objects, truth_objects
+    from geograph_cli.evaluation.scene import evaluate_model, load_eval_model
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -293,7 +266,7 @@ def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     t = time.perf_counter()
     dataset = PreparedDataset.open(data)
     map_eval = evaluate_map(read_map_objects(map_path), truth_objects(dataset, "test"))
-    loaded = load_geograph_model(run)
+    loaded = load_eval_model(run)
     model_eval = evaluate_model(loaded, dataset, "test", geometry=True)
     summaries: dict[str, dict[str, float] | str] = {
         "geometry": model_eval.evaluators["geometry"].summary(),

@@ -1,4 +1,4 @@
-"""Scoring model output and maps against ground truth: the paper's metrics.
+"""A model on a split's scenes against the truth (``geograph eval --model``).
 
 A SceneEvaluator collects, over a split: every view's detections against its boxes
 (detection mAP@0.5), every scene's edge scores against the instances the detections
@@ -6,9 +6,8 @@ matched (re-ID mAP and edge P/R/F1, metrics.reid), how the final objects group t
 detections (pairwise clustering P/R/F1), and every predicted object's position against
 the true object it stands for (geo error, haversine metres).
 
-``evaluate_model`` runs a trained model (and optionally the geometry-only baseline) over
-a split's scenes into SceneEvaluators; ``evaluate_map`` scores a map file's objects
-against the split's true objects by greedy matching in score order (metrics.geo).
+``evaluate_model`` runs a loaded GeoGraph model (model.loading) and optionally the
+geometry-only baseline (evaluation.baselines) over a split's scenes into SceneEvaluators.
 """
 
 from __future__ import annotations
@@ -20,25 +19,19 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.errors import DataError, RunError
+from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame, haversine_m
 from geograph_cli.metrics.detection import box_iou_np, evaluate_detections
 from geograph_cli.metrics.geo import (
-    MapMetrics,
-    Matching,
-    PRCurve,
     error_stats,
-    map_metrics,
-    match_greedy,
-    precision_recall_curve,
 )
 from geograph_cli.metrics.reid import SceneEdges, edge_prf, reid_metrics, scene_edges
+from geograph_cli.model.batch import SceneBatch
 
-if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model or map is evaluated
+if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model is evaluated
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.data.records import SceneRecord
-    from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
+    from geograph_cli.model.loading import LoadedModel
 
 MATCH_IOU = 0.5
 
@@ -194,187 +187,18 @@ class SceneEvaluator:
         return precision, recall
 
 
-# --- maps against the truth (geograph eval --haversine) ---------------------------------
-
-
-@dataclass(frozen=True)
-class TruthObjects:
-    """T true objects of a split: lat, lon (T,) degrees; difficult (T,) bool;
-    instance_id (T,) the dataset's ids; class_name: T names."""
-
-    lat: np.ndarray
-    lon: np.ndarray
-    difficult: np.ndarray
-    instance_id: np.ndarray
-    class_name: list[str]
-
-    def __len__(self) -> int:
-        return len(self.lat)
-
-
-@dataclass(frozen=True)
-class PredictedObjects:
-    """P map objects: lat, lon, score (P,), read from a map file's objects layer."""
-
-    lat: np.ndarray
-    lon: np.ndarray
-    score: np.ndarray
-    path: Path
-
-    def __len__(self) -> int:
-        return len(self.lat)
-
-
-def split_image_ids(dataset: PreparedDataset, split: str | None) -> set[str]:
-    """Image ids of a split: the images of its scenes and the cameras tagged with it."""
-    if split is None:
-        return set(dataset.cameras)
-    ids = {i for s in dataset.scenes_in(split) for i in s.image_ids}
-    ids |= {i for i, c in dataset.cameras.items() if c.split == split}
-    return ids
-
-
-def truth_objects(dataset: PreparedDataset, split: str | None,
-                  classes: set[str] | None = None) -> TruthObjects:
-    """The true objects seen in a split's images: unique instance ids with a known position.
-
-    An object's position is the mean of its annotations' positions (they agree in every
-    supported format); it is difficult when all its annotations in the split are.
-    DataError when the split has no image or no object with a known position.
-    """
-    ids = split_image_ids(dataset, split)
-    if not ids:
-        raise DataError(f"no images in split {split!r}", path=dataset.root)
-    found: dict[int, list] = {}
-    for image_id in sorted(ids):
-        for ann in dataset.annotations.get(image_id, []):
-            if ann.instance_id < 0 or not (np.isfinite(ann.obj_lat) and np.isfinite(ann.obj_lon)):
-                continue
-            if classes is not None and ann.class_name not in classes:
-                continue
-            found.setdefault(int(ann.instance_id), []).append(ann)
-    if not found:
-        raise DataError(f"split {split!r} has no object with an instance id and a known "
-                        "position to score against", path=dataset.root)
-    keys = sorted(found)
-    lat = np.array([np.mean([a.obj_lat for a in found[k]]) for k in keys])
-    lon = np.array([np.mean([a.obj_lon for a in found[k]]) for k in keys])
-    difficult = np.array([all(a.difficult for a in found[k]) for k in keys], dtype=bool)
-    return TruthObjects(lat, lon, difficult, np.array(keys, dtype=np.int64),
-                        [found[k][0].class_name for k in keys])
-
-
-def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score"
-                     ) -> PredictedObjects:
-    """The Point objects of a map (.gpkg layer ``layer``, or a .geojson file) in degrees.
-
-    A layer in another CRS is reprojected to EPSG:4326; one without a CRS is refused (its
-    coordinates could be anything). DataError naming the file for a missing layer, a
-    missing or non-numeric score column, or geometry that is not points.
-    """
-    import geopandas as gpd
-    import pyogrio
-
-    path = Path(path)
-    if not path.is_file():
-        raise DataError("map file not found", path=path)
-    suffix = path.suffix.lower()
-    if suffix not in (".gpkg", ".geojson", ".json"):
-        raise DataError(f"unsupported map format {path.suffix or '(none)'} (use .gpkg or "
-                        ".geojson)", path=path)
-    try:
-        layers = [str(n) for n in pyogrio.list_layers(path)[:, 0]]
-    except Exception as exc:  # pyogrio raises several error types for unreadable files
-        raise DataError(f"not a readable map ({exc.__class__.__name__})", path=path) from exc
-    if suffix == ".gpkg" and layer not in layers:
-        raise DataError(f"no layer {layer!r} (layers: {', '.join(layers) or 'none'})", path=path)
-    try:
-        frame = gpd.read_file(path, layer=layer if suffix == ".gpkg" else None,
-                              engine="pyogrio")
-    except Exception as exc:
-        raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
-                        path=path) from exc
-    if score_column not in frame.columns:
-        raise DataError(f"layer {layer!r} has no {score_column!r} column (columns: "
-                        f"{', '.join(c for c in frame.columns if c != 'geometry') or 'none'})",
-                        path=path)
-    if len(frame) and frame.crs is None:
-        raise DataError(f"layer {layer!r} has no coordinate reference system; write it "
-                        "in EPSG:4326 or with its CRS", path=path)
-    if len(frame) and frame.crs.to_epsg() != 4326:
-        frame = frame.to_crs("EPSG:4326")
-    frame = frame[frame.geometry.notna() & ~frame.geometry.is_empty]
-    if len(frame) and not (frame.geometry.geom_type == "Point").all():
-        kinds = sorted(set(frame.geometry.geom_type) - {"Point"})
-        raise DataError(f"layer {layer!r} holds {', '.join(kinds)} geometry, not points",
-                        path=path)
-    try:
-        score = np.asarray(frame[score_column], dtype=float)
-    except (TypeError, ValueError):
-        raise DataError(f"column {score_column!r} is not numeric", path=path) from None
-    if not np.all(np.isfinite(score)):
-        raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
-    return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
-                            np.asarray(frame.geometry.x, dtype=float), score, path)
-
-
-@dataclass(frozen=True)
-class MapEvaluation:
-    """A map scored against the truth: metrics (MapMetrics), the matching at the error
-    threshold, and a precision/recall curve per threshold (metres -> PRCurve)."""
-
-    metrics: MapMetrics
-    matching: Matching
-    curves: dict[float, PRCurve]
-    pred: PredictedObjects
-    truth: TruthObjects
-
-
-def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
-                 thresholds: tuple[float, ...] = (2.0, 4.0, 8.0), max_dist_m: float = 4.0
-                 ) -> MapEvaluation:
-    """Greedy score-order matching at each threshold (metrics.geo, the Pasadena trees
-    protocol) and the geo error of the matches within max_dist_m (metres)."""
-    metrics = map_metrics(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
-                          thresholds, max_dist_m)
-    curves = {float(t): precision_recall_curve(
-        match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
-                     float(t)), pred.score) for t in thresholds}
-    matching = match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon,
-                            truth.difficult, max_dist_m)
-    return MapEvaluation(metrics, matching, curves, pred, truth)
-
-
 # --- a model on a split (geograph eval --model) -----------------------------------------
 
 
-@dataclass
-class LoadedModel:
-    """A GeoGraph model rebuilt from its run, in eval mode, with its classes."""
+def load_eval_model(run: Path) -> LoadedModel:
+    """A run folder or checkpoint -> its GeoGraph model on the CPU (model.loading);
+    RunError for a detector-only run."""
+    from geograph_cli.model.checkpoint import GEOGRAPH_KIND
+    from geograph_cli.model.loading import load_model
 
-    model: GeoGraphModel
-    classes: list[str]
-    source: Path
-
-    @property
-    def config(self) -> GeoGraphConfig:
-        return self.model.config
-
-
-def load_geograph_model(run: Path) -> LoadedModel:
-    """A run folder or checkpoint -> its GeoGraph model; RunError for a detector-only run."""
-    from geograph_cli.engine.checkpoint import load_checkpoint, resolve_checkpoint
-    from geograph_cli.engine.tasks import GEOGRAPH_KIND, build_task
-
-    path = resolve_checkpoint(Path(run))
-    ckpt = load_checkpoint(path)
-    if ckpt.model_kind != GEOGRAPH_KIND:
-        raise RunError(f"{path}: a {ckpt.model_kind!r} run cannot re-identify or localise; "
-                       "evaluate a run trained with --stage all")
-    task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes, load_weights=False)
-    task.model.load_state_dict(ckpt.model_state)
-    task.model.eval()
-    return LoadedModel(task.model, list(ckpt.classes), path)  # type: ignore[arg-type]
+    return load_model(run, require=GEOGRAPH_KIND,
+                      refusal="a {kind!r} run cannot re-identify or localise; evaluate a run "
+                              "trained with --stage all")
 
 
 def split_scenes(dataset: PreparedDataset, split: str | None) -> list[SceneRecord]:
@@ -408,15 +232,15 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
     Detection mAP uses every decoded detection (the whole score range); re-ID and geo error
     use the detections kept at score_thr, clustered with ``cluster`` ('cc' | 'cannot_link',
     default the model's) at edge score ``edge_thr`` (default the model's), which is also
-    the re-ID metrics' threshold. With geometry, the geometry-only baseline (engine.baselines)
+    the re-ID metrics' threshold. With geometry, the geometry-only baseline (evaluation.baselines)
     re-associates the same detections from bearings alone and is scored beside it.
     """
     import torch
 
-    from geograph_cli.engine.baselines import geometry_association
-    from geograph_cli.engine.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.evaluation.baselines import geometry_association
     from geograph_cli.model.detector import DetectionDecoder
     from geograph_cli.model.geograph import infer_scenes, scene_views
+    from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
     model, cfg = loaded.model, loaded.config
     shared = set(loaded.classes) & set(dataset.classes)

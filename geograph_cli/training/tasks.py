@@ -1,6 +1,6 @@
 """The two training stages: the detector alone, and GeoGraph end to end.
 
-Each is a TrainTask for engine.train.Trainer: it owns its model, a loss module whose
+Each is a TrainTask for training.loop.Trainer: it owns its model, a loss module whose
 forward(batch) returns named losses (the module DistributedDataParallel wraps), and its
 validation on a split.
 """
@@ -15,12 +15,17 @@ import numpy as np
 import torch
 from torch import nn
 
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.engine.checkpoint import Checkpoint
-from geograph_cli.engine.evaluate import SceneEvaluator
 from geograph_cli.errors import RunError
+from geograph_cli.evaluation.scene import SceneEvaluator
+from geograph_cli.model.batch import SceneBatch
+from geograph_cli.model.checkpoint import DETECTOR_KIND, GEOGRAPH_KIND, Checkpoint
 from geograph_cli.model.config import DetectorConfig
-from geograph_cli.model.detector import DetectionDecoder, DetectionLoss, EfficientDetNet
+from geograph_cli.model.detector import (
+    DetectionDecoder,
+    DetectionLoss,
+    EfficientDetNet,
+    load_backbone_weights,
+)
 from geograph_cli.model.geograph import (
     GeoGraphConfig,
     GeoGraphModel,
@@ -28,21 +33,9 @@ from geograph_cli.model.geograph import (
     infer_scenes,
     scene_views,
 )
-from geograph_cli.model.pretrained import load_pretrained_backbone
 
 log = logging.getLogger(__name__)
 
-DETECTOR_KIND = "detector"
-GEOGRAPH_KIND = "geograph"
-
-
-def load_backbone_weights(detector: EfficientDetNet, config: DetectorConfig,
-                          weights: str | None) -> None:
-    """ImageNet weights for the backbone when the config asks for them (logged)."""
-    if config.pretrained:
-        load_pretrained_backbone(detector.backbone, weights)
-    else:
-        log.info("randomly initialised %s backbone", config.backbone.name)
 
 
 class _DetectorLossModule(nn.Module):
@@ -114,10 +107,8 @@ class GeoGraphTask(_Task):
     """Stage 'all': detector + GNN + geo net end to end.
 
     Validated by detection mAP, re-ID mAP, clustering and geo error; the best checkpoint
-    maximises the mean of detection mAP and the clustering's pairwise F1 (how well the
-    final objects group detections across views). Not re-ID mAP: under its contamination
-    rule a model that links nothing scores higher than one that links most views right
-    and a few wrong, so it picked the first epochs of runs that went on to learn.
+    maximises det_cluster_mean, the mean of detection mAP and the clustering's pairwise F1
+    (README, "Design": why not re-ID mAP).
     """
 
     model_kind = GEOGRAPH_KIND

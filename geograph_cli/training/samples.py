@@ -15,16 +15,10 @@ import cv2
 import numpy as np
 import torch
 
+from geograph_cli.data.images import read_image_rgb, scaled_camera, to_tensor_image
 from geograph_cli.data.records import NO_INSTANCE, AnnotationRecord, CameraRecord, SceneRecord
-from geograph_cli.engine.batch import SceneBatch
-from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
-
-IMAGENET_MEAN = np.array([0.485, 0.456, 0.406], dtype=np.float32)
-IMAGENET_STD = np.array([0.229, 0.224, 0.225], dtype=np.float32)
-
-# OpenCV's own threads would fight the DataLoader workers and the model for the 2 cores.
-cv2.setNumThreads(1)
+from geograph_cli.model.batch import SceneBatch
 
 
 @dataclass(frozen=True)
@@ -57,24 +51,6 @@ class ViewSample:
     heading_deg: float
     height_m: float
     camera: dict
-
-
-def read_image_rgb(path: Path) -> np.ndarray:
-    """Decode an image file to (H, W, 3) uint8 RGB; DataError naming the file if it cannot."""
-    data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
-    if data is None:
-        raise DataError("image file not found", path=path, reason="missing image")
-    image = cv2.imdecode(data, cv2.IMREAD_COLOR)
-    if image is None:
-        raise DataError("not a readable image", path=path, reason="unreadable image")
-    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
-
-
-def scaled_camera(camera: dict, width: int, height: int) -> dict:
-    """The camera model dict for the image resized to width x height (fields of view kept)."""
-    out = dict(camera)
-    out["width"], out["height"] = int(width), int(height)
-    return out
 
 
 def roll_panorama(image: np.ndarray, boxes: np.ndarray, heading_deg: float, shift_px: int
@@ -152,11 +128,6 @@ def load_view(camera: CameraRecord, annotations: Sequence[AnnotationRecord], ima
         lat=float(camera.lat), lon=float(camera.lon), heading_deg=heading,
         height_m=float(camera.height_m), camera=scaled_camera(camera.camera, in_w, in_h),
     )
-
-
-def to_tensor_image(image: np.ndarray) -> torch.Tensor:
-    """(H, W, 3) float RGB in [0, 1] -> (3, H, W) ImageNet-normalised tensor."""
-    return torch.from_numpy(((image - IMAGENET_MEAN) / IMAGENET_STD).transpose(2, 0, 1).copy())
 
 
 def collate_scenes(scenes: Sequence[Sequence[ViewSample]]) -> SceneBatch:

@@ -12,11 +12,16 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from scipy.spatial import cKDTree
 
 from geograph_cli.geometry import triangulate_rays
+
+if TYPE_CHECKING:
+    from geograph_cli.mapping.detect import DetectionTable
+    from geograph_cli.mapping.localize import DetectionPlaces
 
 
 class _CannotLinkUnion:
@@ -178,3 +183,14 @@ def fuse_objects(labels: np.ndarray, det_pos: np.ndarray, det_cam: np.ndarray,
         cls[k] = int(np.bincount(det_class[idx]).argmax())
     return FusedObjects(out["east"], out["north"], out["uncertainty_m"], n_views, out["score"],
                         cls, tri)
+
+
+def merge_and_fuse(groups: list[np.ndarray], group_score: np.ndarray, table: DetectionTable,
+                   places: DetectionPlaces, merge_radius_m: float
+                   ) -> tuple[np.ndarray, FusedObjects]:
+    """Stage C: map object per detection and the fused objects."""
+    labels = merge_scene_objects(groups, group_score, table.image, table.label, places.pos,
+                                 merge_radius_m)
+    fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
+                         table.label, table.image)
+    return labels, fused

@@ -1,0 +1,1 @@
+"""``geograph triangulate``: objects from bearing observations alone (no images)."""

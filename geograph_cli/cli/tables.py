@@ -1,0 +1,123 @@
+"""Rich tables that more than one command prints: map summaries, eval results."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+from rich.console import Console
+from rich.table import Table
+
+from geograph_cli.cli.console import stdout
+
+if TYPE_CHECKING:  # torch / geopandas load when a command runs, not for --help
+    from geograph_cli.evaluation.map import MapEvaluation
+    from geograph_cli.mapping.options import MapStats
+
+
+METHOD_TITLES = {"geometry": "geometry only", "appearance": "appearance only",
+                 "ours": "GeoGraph (ours)"}
+
+
+# Piped output has no terminal width; rich would squeeze the tables into 80 columns.
+PIPE_WIDTH = 160
+
+
+def print_table(table: Table) -> None:
+    """A table on stdout, at full width when stdout is not a terminal."""
+    if stdout.is_terminal:
+        stdout.print(table)
+    else:  # rich caps print(width=) at the console's width, so a wider console it is
+        Console(width=PIPE_WIDTH, soft_wrap=True, highlight=False).print(table)
+
+
+def _fmt(value: float | None, digits: int = 3) -> str:
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    return f"{value:.{digits}f}"
+
+
+def map_table(ev: MapEvaluation, title: str) -> Table:
+    """P/R/F1 and AP by score per distance threshold, with the error in the caption."""
+    m = ev.metrics
+    table = Table(title=f"{title}: {m.n_pred} predicted, {m.n_true} true objects "
+                        f"({m.n_difficult} difficult, ignored)")
+    for name in ("within", "TP", "FP", "FN", "precision", "recall", "F1", "AP"):
+        table.add_column(name, justify="right")
+    for t in m.thresholds:
+        table.add_row(f"{t.max_dist_m:g} m", str(t.n_tp), str(t.n_fp), str(t.n_fn),
+                      _fmt(t.precision), _fmt(t.recall), _fmt(t.f1), _fmt(t.average_precision))
+    e = m.error
+    table.caption = (f"geo error of the {e.n} objects matched within {m.error_max_dist_m:g} m: "
+                     f"mean {_fmt(e.mean_m, 2)} m, median {_fmt(e.median_m, 2)} m, "
+                     f"p90 {_fmt(e.p90_m, 2)} m")
+    return table
+
+
+def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
+                  title: str) -> Table:
+    """One row per method, like the paper's Table 1 (plus Table 2's edge P/R/F1)."""
+    table = Table(title=title)
+    for name in ("method", "views", "det mAP", "re-ID mAP", "edge P", "edge R", "edge F1",
+                 "group F1", "geo MAE m", "median m", "p90 m", "objects"):
+        table.add_column(name, justify="left" if name == "method" else "right")
+    for key in ("geometry", "appearance", "ours"):
+        if key not in methods:
+            continue
+        row = methods[key]
+        label = METHOD_TITLES[key]
+        view_text = "all" if views is None else str(views)
+        if isinstance(row, str):
+            table.add_row(label, view_text, *([row] + ["-"] * 9))
+            continue
+        table.add_row(label, view_text, _fmt(row["det_map"]), _fmt(row["reid_map"]),
+                      _fmt(row["edge_precision"]), _fmt(row["edge_recall"]),
+                      _fmt(row["edge_f1"]), _fmt(row["cluster_f1"]),
+                      _fmt(row["geo_mae_m"], 2),
+                      _fmt(row["geo_median_m"], 2), _fmt(row["geo_p90_m"], 2),
+                      str(int(row["geo_matched"])))
+    table.caption = ("group F1: cross-view pairs of matched detections that the final objects "
+                     "put together, against the pairs of one true object")
+    if "geometry" in methods:
+        table.caption += ("; geometry only: GeoGraph's detections clustered by their bearings "
+                          "and flat-ground ranges (no appearance); edge score 0.5 + 0.5q inside "
+                          "a cluster, 0.49q outside, q = exp(-d^2 / 2(5 m)^2) of the "
+                          "detections' ground points")
+    return table
+
+
+def class_table(summary: dict[str, float], classes: list[str]) -> Table:
+    """Detection AP@0.5 per class."""
+    table = Table(title="detection AP@0.5 per class")
+    table.add_column("class")
+    table.add_column("AP", justify="right")
+    for name in classes:
+        table.add_row(name, _fmt(summary.get(f"det_ap_{name}", float("nan"))))
+    return table
+def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
+    """The run's counts and the time spent per stage."""
+    table = Table(title="geograph map")
+    table.add_column("item")
+    table.add_column("value", justify="right")
+    table.add_row("images", str(stats.images))
+    table.add_row("images mapped", str(stats.mapped_images))
+    for reason, count in sorted(stats.skipped.items()):
+        table.add_row(f"skipped: {reason}", str(count))
+    table.add_row("scenes", str(stats.scenes))
+    if stats.single_view_scenes:
+        table.add_row("scenes of one image", str(stats.single_view_scenes))
+    table.add_row("detections", str(stats.detections))
+    table.add_row("objects", str(stats.objects))
+    table.add_row("mean views per object",
+                  "-" if stats.objects == 0 else f"{stats.mean_views:.2f}")
+    total = sum(stats.seconds.values())
+    for stage, seconds in stats.seconds.items():
+        table.add_row(f"time: {stage}", f"{seconds:.1f} s")
+    if total > 0 and stats.mapped_images:
+        table.add_row("images per second", f"{stats.mapped_images / total:.2f}")
+    for path in out_files:
+        table.add_row("wrote", str(path))
+    return table
+
+

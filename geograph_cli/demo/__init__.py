@@ -1,0 +1,1 @@
+"""``geograph demo``: the whole pipeline on a small synthetic city, through the library."""

@@ -1,1 +1,0 @@
-"""Training and inference engines: batches of scenes, the training loop, batch mapping."""

@@ -1,0 +1,1 @@
+"""Scoring against the truth: a model on scenes, a map against true objects, baselines."""

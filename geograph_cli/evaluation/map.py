@@ -1,0 +1,189 @@
+"""A map against the truth (``geograph eval --haversine``): objects matched by distance.
+
+``truth_objects`` reads a split's true objects (unique instance ids with a known position)
+from a prepared dataset; ``read_map_objects`` the Point objects of a map file (EPSG:4326
+degrees; a layer without a CRS is refused); ``evaluate_map`` matches them greedily in
+score order at each threshold (metres) and gives precision, recall, F1 and the geo error
+(haversine metres) of the matches within max_dist_m.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+from geograph_cli.errors import DataError
+from geograph_cli.metrics.geo import (
+    MapMetrics,
+    Matching,
+    PRCurve,
+    map_metrics,
+    match_greedy,
+    precision_recall_curve,
+)
+
+if TYPE_CHECKING:  # geopandas loads when a map is read
+    from geograph_cli.data.index import PreparedDataset
+
+
+@dataclass(frozen=True)
+class TruthObjects:
+    """T true objects of a split: lat, lon (T,) degrees; difficult (T,) bool;
+    instance_id (T,) the dataset's ids; class_name: T names."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    difficult: np.ndarray
+    instance_id: np.ndarray
+    class_name: list[str]
+
+    def __len__(self) -> int:
+        return len(self.lat)
+
+
+@dataclass(frozen=True)
+class PredictedObjects:
+    """P map objects: lat, lon, score (P,), read from a map file's objects layer."""
+
+    lat: np.ndarray
+    lon: np.ndarray
+    score: np.ndarray
+    path: Path
+
+    def __len__(self) -> int:
+        return len(self.lat)
+
+
+def split_image_ids(dataset: PreparedDataset, split: str | None) -> set[str]:
+    """Image ids of a split: the images of its scenes and the cameras tagged with it."""
+    if split is None:
+        return set(dataset.cameras)
+    ids = {i for s in dataset.scenes_in(split) for i in s.image_ids}
+    ids |= {i for i, c in dataset.cameras.items() if c.split == split}
+    return ids
+
+
+def truth_objects(dataset: PreparedDataset, split: str | None,
+                  classes: set[str] | None = None) -> TruthObjects:
+    """The true objects seen in a split's images: unique instance ids with a known position.
+
+    An object's position is the mean of its annotations' positions (they agree in every
+    supported format); it is difficult when all its annotations in the split are.
+    DataError when the split has no image or no object with a known position.
+    """
+    ids = split_image_ids(dataset, split)
+    if not ids:
+        raise DataError(f"no images in split {split!r}", path=dataset.root)
+    found: dict[int, list] = {}
+    for image_id in sorted(ids):
+        for ann in dataset.annotations.get(image_id, []):
+            if ann.instance_id < 0 or not (np.isfinite(ann.obj_lat) and np.isfinite(ann.obj_lon)):
+                continue
+            if classes is not None and ann.class_name not in classes:
+                continue
+            found.setdefault(int(ann.instance_id), []).append(ann)
+    if not found:
+        raise DataError(f"split {split!r} has no object with an instance id and a known "
+                        "position to score against", path=dataset.root)
+    keys = sorted(found)
+    lat = np.array([np.mean([a.obj_lat for a in found[k]]) for k in keys])
+    lon = np.array([np.mean([a.obj_lon for a in found[k]]) for k in keys])
+    difficult = np.array([all(a.difficult for a in found[k]) for k in keys], dtype=bool)
+    return TruthObjects(lat, lon, difficult, np.array(keys, dtype=np.int64),
+                        [found[k][0].class_name for k in keys])
+
+
+def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score"
+                     ) -> PredictedObjects:
+    """The Point objects of a map (.gpkg layer ``layer``, or a .geojson file) in degrees.
+
+    A layer in another CRS is reprojected to EPSG:4326; one without a CRS is refused (its
+    coordinates could be anything). DataError naming the file for a missing layer, a
+    missing or non-numeric score column, or geometry that is not points.
+    """
+    import geopandas as gpd
+    import pyogrio
+
+    path = Path(path)
+    if not path.is_file():
+        raise DataError("map file not found", path=path)
+    suffix = path.suffix.lower()
+    if suffix not in (".gpkg", ".geojson", ".json"):
+        raise DataError(f"unsupported map format {path.suffix or '(none)'} (use .gpkg or "
+                        ".geojson)", path=path)
+    try:
+        layers = [str(n) for n in pyogrio.list_layers(path)[:, 0]]
+    except Exception as exc:  # pyogrio raises several error types for unreadable files
+        raise DataError(f"not a readable map ({exc.__class__.__name__})", path=path) from exc
+    if suffix == ".gpkg" and layer not in layers:
+        raise DataError(f"no layer {layer!r} (layers: {', '.join(layers) or 'none'})", path=path)
+    try:
+        frame = gpd.read_file(path, layer=layer if suffix == ".gpkg" else None,
+                              engine="pyogrio")
+    except Exception as exc:
+        raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
+                        path=path) from exc
+    if score_column not in frame.columns:
+        raise DataError(f"layer {layer!r} has no {score_column!r} column (columns: "
+                        f"{', '.join(c for c in frame.columns if c != 'geometry') or 'none'})",
+                        path=path)
+    if len(frame) and frame.crs is None:
+        raise DataError(f"layer {layer!r} has no coordinate reference system; write it "
+                        "in EPSG:4326 or with its CRS", path=path)
+    if len(frame) and frame.crs.to_epsg() != 4326:
+        frame = frame.to_crs("EPSG:4326")
+    frame = frame[frame.geometry.notna() & ~frame.geometry.is_empty]
+    if len(frame) and not (frame.geometry.geom_type == "Point").all():
+        kinds = sorted(set(frame.geometry.geom_type) - {"Point"})
+        raise DataError(f"layer {layer!r} holds {', '.join(kinds)} geometry, not points",
+                        path=path)
+    try:
+        score = np.asarray(frame[score_column], dtype=float)
+    except (TypeError, ValueError):
+        raise DataError(f"column {score_column!r} is not numeric", path=path) from None
+    if not np.all(np.isfinite(score)):
+        raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
+    return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
+                            np.asarray(frame.geometry.x, dtype=float), score, path)
+
+
+@dataclass(frozen=True)
+class MapEvaluation:
+    """A map scored against the truth: metrics (MapMetrics), the matching at the error
+    threshold, and a precision/recall curve per threshold (metres -> PRCurve)."""
+
+    metrics: MapMetrics
+    matching: Matching
+    curves: dict[float, PRCurve]
+    pred: PredictedObjects
+    truth: TruthObjects
+
+
+def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
+                 thresholds: tuple[float, ...] = (2.0, 4.0, 8.0), max_dist_m: float = 4.0
+                 ) -> MapEvaluation:
+    """Greedy score-order matching at each threshold (metrics.geo, the Pasadena trees
+    protocol) and the geo error of the matches within max_dist_m (metres)."""
+    metrics = map_metrics(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
+                          thresholds, max_dist_m)
+    curves = {float(t): precision_recall_curve(
+        match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
+                     float(t)), pred.score) for t in thresholds}
+    matching = match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon,
+                            truth.difficult, max_dist_m)
+    return MapEvaluation(metrics, matching, curves, pred, truth)
+
+
+def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: float
+                      ) -> MapEvaluation:
+    """``geograph eval --haversine``: a map file's objects against a prepared dataset's true
+    objects of split, at 2, 4 and 8 m and max_dist_m (metres)."""
+    from geograph_cli.data.index import PreparedDataset
+
+    predicted = read_map_objects(pred)
+    truth_set = truth_objects(PreparedDataset.open(truth), split)
+    thresholds = tuple(sorted({2.0, 4.0, 8.0, float(max_dist_m)}))
+    return evaluate_map(predicted, truth_set, thresholds, max_dist_m)

@@ -1,0 +1,110 @@
+"""Stage B: which detections of a scene are one object.
+
+The GNN scores every same-class pair of a scene's cached detections (``ModelEdgeScorer``,
+(n, n) probabilities); ``associate_scene`` clusters them (clustering.scene: connected
+components or cannot-link, which never joins two boxes of one image) into scene objects,
+each with the mean score of its detections. ``run_association_stage`` does it for every
+scene in batches, storing each batch as it finishes so a resumed run skips it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+
+import numpy as np
+import torch
+
+from geograph_cli.clustering.scene import cluster_detections
+from geograph_cli.geometry import LocalFrame
+from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_batch
+from geograph_cli.mapping.options import MapOptions
+from geograph_cli.mapping.store import PartialStore
+from geograph_cli.model.geograph import GeoGraphModel, node_geometry, node_inputs_from_features
+
+EdgeScorer = Callable[[list[np.ndarray]], list[np.ndarray]]
+"""Scenes' detection indices (n_s,) into the DetectionTable -> (n_s, n_s) probabilities."""
+
+
+class ModelEdgeScorer:
+    """The GNN's edge probabilities for scenes of cached detections."""
+
+    def __init__(self, model: GeoGraphModel, images: MapImages, table: DetectionTable,
+                 frame: LocalFrame) -> None:
+        self.model = model
+        self.images = images
+        self.table = table
+        self.frame = frame
+        self.device = next(model.parameters()).device
+
+    @torch.inference_mode()
+    def __call__(self, scenes: list[np.ndarray]) -> list[np.ndarray]:
+        if not scenes:
+            return []
+        # One batch view per (scene, image) pair that has detections in the scene.
+        view_image, view_scene, node_view = [], [], []
+        for s, dets in enumerate(scenes):
+            imgs, local = np.unique(self.table.image[dets], return_inverse=True)
+            node_view.append(local.reshape(-1) + len(view_image))
+            view_image.extend(imgs.tolist())
+            view_scene.extend([s] * len(imgs))
+        batch = cached_scene_batch(self.images, np.array(view_image, np.int64),
+                                   np.array(view_scene, np.int64), len(scenes), self.frame,
+                                   self.device)
+        all_dets = np.concatenate(scenes)
+        view = torch.as_tensor(np.concatenate(node_view), device=self.device)
+        boxes = torch.as_tensor(self.table.boxes_model[all_dets], device=self.device)
+        feats = torch.as_tensor(self.table.features[all_dets], device=self.device)
+        geometry = node_geometry(self.model, batch, view, boxes)
+        x = node_inputs_from_features(self.model, batch, feats, view, geometry)
+        sizes = [len(d) for d in scenes]
+        logits, _ = self.model.edge_logits(list(torch.split(x, sizes)))
+        probs = torch.sigmoid(logits).double().cpu().numpy()
+        return [probs[s, :n, :n] for s, n in enumerate(sizes)]
+
+
+def associate_scene(edge_scores: np.ndarray, dets: np.ndarray, det_image: np.ndarray,
+                    det_score: np.ndarray, method: str, threshold: float
+                    ) -> tuple[list[np.ndarray], np.ndarray]:
+    """One scene's detections (n,) -> its objects (member arrays) and their mean scores."""
+    if len(dets) == 0:
+        return [], np.zeros(0)
+    object_id = cluster_detections(edge_scores, det_image[dets], method, threshold)
+    groups = [dets[object_id == k] for k in range(int(object_id.max()) + 1)]
+    return groups, np.array([float(det_score[g].mean()) for g in groups])
+
+
+def scene_detections(scenes: Sequence[Sequence[int]], det_image: np.ndarray
+                     ) -> list[np.ndarray]:
+    """Each scene's detection indices (its images' detections, images in scene order)."""
+    order = np.argsort(det_image, kind="stable")
+    starts = np.searchsorted(det_image[order], np.arange(int(det_image.max(initial=-1)) + 2))
+    def of(image: int) -> np.ndarray:
+        if image + 1 >= len(starts):
+            return np.zeros(0, np.int64)
+        return order[starts[image]:starts[image + 1]]
+    return [np.concatenate([of(i) for i in s]) if s else np.zeros(0, np.int64) for s in scenes]
+
+
+def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
+                          table: DetectionTable, store: PartialStore, options: MapOptions
+                          ) -> tuple[list[np.ndarray], np.ndarray]:
+    """Stage B with resume: every scene's objects, in scene batches stored as they finish."""
+    done, groups, scores = store.load_scenes()
+    finished = set(done)
+    per_scene = scene_detections(scenes, table.image)
+    todo = [s for s in range(len(scenes)) if s not in finished]
+    for start in range(0, len(todo), options.scene_batch):
+        batch = todo[start:start + options.scene_batch]
+        # Scenes without detections need no GNN pass.
+        with_dets = [s for s in batch if len(per_scene[s])]
+        probs = dict(zip(with_dets, scorer([per_scene[s] for s in with_dets]), strict=True))
+        batch_groups, batch_scores = [], []
+        for s in batch:
+            g, sc = associate_scene(probs.get(s, np.zeros((0, 0))), per_scene[s], table.image,
+                                    table.score, options.cluster, options.edge_thr)
+            batch_groups.append(g)
+            batch_scores.append(sc)
+        store.save_scenes(np.array(batch, np.int64), batch_groups, batch_scores)
+        groups.extend(g for per in batch_groups for g in per)
+        scores.extend(float(v) for per in batch_scores for v in per)
+    return groups, np.asarray(scores, dtype=float)

@@ -1,0 +1,44 @@
+"""A map run's result as export layers (GeoDataFrames, EPSG:4326)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from geograph_cli.mapping.result import MapResult
+
+
+def map_layers(result: MapResult) -> dict[str, Any]:
+    """The objects, detections, cameras and rays layers (GeoDataFrames, EPSG:4326)."""
+    from geograph_cli.export.vector import (
+        cameras_layer,
+        detections_layer,
+        objects_layer,
+        rays_layer,
+    )
+
+    f, frame, images, table = result.fused, result.frame, result.images, result.table
+    names = np.array(result.classes, dtype=object)
+    obj_lat, obj_lon = frame.to_geo(f.east, f.north) if len(f.east) else (np.zeros(0),
+                                                                           np.zeros(0))
+    obj_lat, obj_lon = np.atleast_1d(obj_lat), np.atleast_1d(obj_lon)
+    objects = objects_layer(obj_lat, obj_lon, f.score, f.n_views, f.uncertainty_m,
+                            names[f.class_index] if len(f.east) else [], np.arange(len(f.east)))
+    det_lat, det_lon = frame.to_geo(result.places.pos[:, 0], result.places.pos[:, 1]) \
+        if len(table) else (np.zeros(0), np.zeros(0))
+    det_images = [images.ids[i] for i in table.image]
+    detections = detections_layer(det_images, table.boxes_image, table.score, result.labels,
+                                  np.atleast_1d(det_lat), np.atleast_1d(det_lon),
+                                  names[table.label] if len(table) else [])
+    ok = np.flatnonzero(result.ok_image)
+    cameras = cameras_layer(images.lat[ok], images.lon[ok], images.heading_deg[ok],
+                            [images.ids[i] for i in ok])
+    has_obj = result.labels >= 0
+    rays = rays_layer(images.lat[table.image[has_obj]], images.lon[table.image[has_obj]],
+                      obj_lat[result.labels[has_obj]], obj_lon[result.labels[has_obj]],
+                      result.labels[has_obj],
+                      {"image": np.array([images.ids[i] for i in table.image[has_obj]],
+                                         dtype=object),
+                       "bearing_deg": result.places.bearing_deg[has_obj]})
+    return {"objects": objects, "detections": detections, "cameras": cameras, "rays": rays}

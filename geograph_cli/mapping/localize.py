@@ -1,0 +1,51 @@
+"""Stage C's input: every detection's place in the map's metric frame.
+
+``localise_detections`` projects each box's bottom centre to flat ground at the camera
+height and refines it with the geo net -> DetectionPlaces: per detection (N,) the refined
+(east, north) metres, the camera's (east, north) and the absolute bearing in degrees.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from geograph_cli.geometry import LocalFrame
+from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_batch
+from geograph_cli.model.geograph import GeoGraphModel, node_geometry
+from geograph_cli.model.geonet import refine_positions
+
+
+@dataclass
+class DetectionPlaces:
+    """Per detection (N,): refined (east, north) metres in the map frame, the camera's
+    (east, north), and the absolute bearing of the box's ground point in degrees."""
+
+    pos: np.ndarray
+    cam: np.ndarray
+    bearing_deg: np.ndarray
+
+
+@torch.inference_mode()
+def localise_detections(model: GeoGraphModel, images: MapImages, table: DetectionTable,
+                        frame: LocalFrame, chunk: int = 65536) -> DetectionPlaces:
+    """Flat-ground projection + geo-net refinement of every detection, in chunks."""
+    device = next(model.parameters()).device
+    pos, cam, bearing = [], [], []
+    for start in range(0, len(table), chunk):
+        rows = slice(start, start + chunk)
+        imgs, local = np.unique(table.image[rows], return_inverse=True)
+        batch = cached_scene_batch(images, imgs, np.zeros(len(imgs), np.int64), 1, frame, device)
+        view = torch.as_tensor(local.reshape(-1), device=device)
+        geometry = node_geometry(model, batch, view,
+                                 torch.as_tensor(table.boxes_model[rows], device=device))
+        refined = refine_positions(model.geonet, geometry.cam_local, geometry.ground,
+                                   geometry.boxes_norm, model.config.metric_scale_m)
+        pos.append(refined.double().cpu().numpy())
+        cam.append(geometry.cam_local.double().cpu().numpy())
+        bearing.append(geometry.ground[2].double().cpu().numpy())
+    if not pos:
+        return DetectionPlaces(np.zeros((0, 2)), np.zeros((0, 2)), np.zeros(0))
+    return DetectionPlaces(np.concatenate(pos), np.concatenate(cam), np.concatenate(bearing))

@@ -1,0 +1,89 @@
+"""The settings of a map run, and its counts: one MapOptions holds every setting.
+
+Thresholds are probabilities in (0, 1); ``merge_radius_m`` and ``radius_m`` are metres.
+``edge_thr`` and ``cluster`` left None take the model's own; ``fingerprint`` lists only
+the settings that change the map, which a resumed run must share with the interrupted one.
+"""
+
+from __future__ import annotations
+
+from collections import Counter
+from dataclasses import dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from geograph_cli.model.geograph import GeoGraphConfig
+
+STAGES = ("read", "detect", "associate", "merge", "write")
+
+
+# The settings that change the map; a resumed run must share them with the interrupted one.
+RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes")
+
+
+@dataclass(frozen=True)
+class MapOptions:
+    """Every setting of a map run, from the command line or the demo.
+
+    Input: split (only its images / scenes), limit (the first N images by id), radius_m
+    and views (regroup the scenes; defaults 30 m and 4 views for a photo folder).
+    Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model).
+    Stages: batch_size images per detector batch, workers decoding processes, score_thr
+    and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
+    merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
+    (how often partial results are stored). Output: all_layers (GeoJSON: a file per layer),
+    viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
+    """
+
+    batch_size: int = 4
+    workers: int = 1
+    score_thr: float = 0.3
+    nms_iou: float = 0.5
+    edge_thr: float | None = None
+    cluster: str | None = None
+    merge_radius_m: float = 1.5
+    classes: tuple[str, ...] | None = None
+    chunk_images: int = 256
+    scene_batch: int = 32
+    split: str | None = None
+    limit: int | None = None
+    radius_m: float | None = None
+    views: int | None = None
+    device: str = "auto"
+    all_cores: bool = True
+    all_layers: bool = False
+    viz: Path | None = None
+    resume: bool = False
+    overwrite: bool = False
+
+    def for_model(self, config: GeoGraphConfig | None = None) -> MapOptions:
+        """These options with edge_thr and cluster that were left None set to the model's
+        (GeoGraphConfig's defaults when there is no model)."""
+        config = config or GeoGraphConfig()
+        return replace(
+            self, edge_thr=config.edge_threshold if self.edge_thr is None else self.edge_thr,
+            cluster=config.cluster if self.cluster is None else self.cluster)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The options that change the result (not speed, input or output settings)."""
+        data = {k: getattr(self, k) for k in RESULT_SETTINGS}
+        data["classes"] = None if self.classes is None else list(self.classes)
+        return data
+
+
+@dataclass
+class MapStats:
+    """Counts and timings for the summary; seconds per stage."""
+
+    images: int = 0
+    mapped_images: int = 0
+    skipped: Counter = field(default_factory=Counter)
+    detections: int = 0
+    scenes: int = 0
+    single_view_scenes: int = 0
+    objects: int = 0
+    mean_views: float = float("nan")
+    seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    def add_time(self, stage: str, seconds: float) -> None:
+        self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds

@@ -1,0 +1,242 @@
+"""``geograph map`` as a library: posed images -> deduplicated object map.
+
+The stages, one module each: input (images and scenes) -> detect (Stage A: every image
+once) -> localize (each detection's flat-ground + geo-net position) -> associate (Stage B:
+GNN edge scores + clustering per scene) -> merge (Stage C: scene objects of overlapping
+scenes -> map objects, each fused by least-squares triangulation of its bearing rays) ->
+layers / viz (output). ``store`` keeps partial results so an interrupted run resumes.
+
+``map_run(src, model, out, options, progress)`` is the one entry point the command and the
+demo call: every setting comes from MapOptions, MapStats is filled here. ``run_map`` runs
+the stages on given images with injectable detect / score / localise steps (tests drive
+them with ground truth).
+
+Metric frame: one LocalFrame (azimuthal equidistant) around the mean camera position of
+the run; output is EPSG:4326.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from geograph_cli.errors import UsageError
+from geograph_cli.geometry import LocalFrame
+from geograph_cli.mapping.associate import EdgeScorer, run_association_stage
+from geograph_cli.mapping.detect import DetectionTable, MapImages
+from geograph_cli.mapping.localize import DetectionPlaces
+from geograph_cli.mapping.merge import merge_and_fuse
+from geograph_cli.mapping.options import MapOptions, MapStats
+from geograph_cli.mapping.result import MapResult
+from geograph_cli.mapping.store import PartialStore
+
+Issue = Callable[[str], None]
+
+
+def run_detection_stage(detect: Callable[[Sequence[int]], Any], store: PartialStore,
+                        num_images: int, feature_dim: int, stats: MapStats, issue: Issue
+                        ) -> tuple[DetectionTable, np.ndarray]:
+    """Stage A with resume: the stored chunks plus detections of the images not yet done.
+
+    detect(indices) yields DetectChunks; each is stored before the next is made. Returns
+    the detections of every image (rows ordered by image, then decoder order) and a mask
+    of the images that were read successfully.
+    """
+    chunks = store.load_detections()
+    done = np.zeros(num_images, dtype=bool)
+    for c in chunks:
+        done[c.done] = True
+    todo = np.flatnonzero(~done).tolist()
+    if todo:
+        for chunk in detect(todo):
+            store.save_detections(chunk)
+            chunks.append(chunk)
+            for _, _, message in chunk.failed:
+                issue(message)
+    ok = np.ones(num_images, dtype=bool)
+    for c in chunks:
+        for index, reason, _ in c.failed:
+            ok[index] = False
+            stats.skipped[reason] += 1
+    table = DetectionTable.concat([c.table for c in chunks], feature_dim)
+    order = np.argsort(table.image, kind="stable")
+    table = table.take(order)
+    return table, ok
+
+
+def map_frame(images: MapImages) -> LocalFrame:
+    """The run's metric frame: around the mean camera position (see the module notes)."""
+    if len(images) == 0:
+        return LocalFrame(0.0, 0.0)
+    return LocalFrame.around(images.lat, images.lon)
+
+
+def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[str],
+            detect: Callable[[Sequence[int]], Any], scorer_for: Callable[..., EdgeScorer],
+            localise: Callable[..., DetectionPlaces], store: PartialStore,
+            options: MapOptions, feature_dim: int, stats: MapStats | None = None,
+            issue: Issue | None = None) -> MapResult:
+    """Stages A, B and C over a run's images and scenes, with partial results in store.
+
+    detect(indices) -> DetectChunks (Stage A); scorer_for(table, frame) -> EdgeScorer and
+    localise(table, frame) -> DetectionPlaces (Stage B); both are injectable so the stages
+    can be driven by a model or, in tests, by ground truth.
+    """
+    stats = stats or MapStats()
+    issue = issue or (lambda message: None)
+    options = options.for_model()  # edge_thr / cluster left None: GeoGraphConfig's defaults
+    frame = map_frame(images)
+    table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
+    stats.mapped_images = int(ok.sum())
+    stats.detections = len(table)
+    if len(table) == 0 and stats.mapped_images:
+        issue("no detections in any image (try a lower --score-thr)")
+
+    t0 = time.perf_counter()
+    scenes_ok = [[i for i in s if ok[i]] for s in scenes]
+    stats.scenes = sum(1 for s in scenes_ok if s)
+    stats.single_view_scenes = sum(1 for s in scenes_ok if len(s) == 1)
+    places = localise(table, frame)
+    groups, group_score = run_association_stage(scorer_for(table, frame), scenes_ok, table,
+                                                store, options)
+    t1 = time.perf_counter()
+    stats.add_time("associate", t1 - t0)
+    labels, fused = merge_and_fuse(groups, group_score, table, places, options.merge_radius_m)
+    stats.add_time("merge", time.perf_counter() - t1)
+    stats.objects = len(fused.east)
+    stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
+    return MapResult(images, ok, table, places, labels, fused, frame, classes, stats)
+
+
+def single_view_messages(scenes: Sequence[Sequence[int]], names: Sequence[str],
+                         images: MapImages) -> list[str]:
+    """One line per scene of a single image: its objects rest on one view only."""
+    return [f"{images.paths[s[0]]}: scene {name} has one image: its objects are placed "
+            "from this view alone (no triangulation)"
+            for s, name in zip(scenes, names, strict=True) if len(s) == 1]
+
+
+def check_classes(wanted: Sequence[str] | None, classes: Sequence[str]) -> list[int] | None:
+    """Label indices of the --class names (None: all); UsageError for an unknown name."""
+    if not wanted:
+        return None
+    unknown = [c for c in wanted if c not in classes]
+    if unknown:
+        raise UsageError(f"--class {unknown[0]!r}: the model knows {', '.join(classes)}")
+    return [list(classes).index(c) for c in wanted]
+
+
+class MapProgress:
+    """What a map run reports as it goes; the defaults report nothing.
+
+    start(total, done): the detector is about to run on total images, done of them already
+    (a resumed run); advance(count): count more images detected; issue(message): one
+    problem (a skipped image, a scene of one view); note(message): information.
+    """
+
+    def start(self, total: int, done: int) -> None:
+        pass
+
+    def advance(self, count: int) -> None:
+        pass
+
+    def issue(self, message: str) -> None:
+        pass
+
+    def note(self, message: str) -> None:
+        pass
+
+
+@dataclass
+class MapRun:
+    """A finished map run: the result, the files written and the scene pictures made."""
+
+    result: MapResult
+    written: list[Path]
+    viz_count: int | None = None
+    stats: MapStats = field(default_factory=MapStats)
+
+
+def map_run(src: Path, model: Path, out: Path, options: MapOptions,
+            progress: MapProgress | None = None) -> MapRun:
+    """Map the posed images of src (a photo folder or a prepared DATA) with the model of
+    a run folder or .pt, write the layers to out (.gpkg / .geojson) and return the run.
+
+    The checkpoint is checked before any work (RunError); an unknown --class is a
+    UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
+    removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
+    """
+    from geograph_cli.export.vector import write_layers
+    from geograph_cli.mapping.associate import ModelEdgeScorer
+    from geograph_cli.mapping.detect import BatchDetector, detect_images
+    from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
+    from geograph_cli.mapping.layers import map_layers
+    from geograph_cli.mapping.localize import localise_detections
+    from geograph_cli.mapping.store import partial_dir, run_manifest
+    from geograph_cli.mapping.viz import write_map_viz
+    from geograph_cli.model.checkpoint import GEOGRAPH_KIND
+    from geograph_cli.model.loading import load_model
+    from geograph_cli.runtime import DistributedContext, pick_device, set_cpu_threads
+
+    progress = progress or MapProgress()
+    dev = pick_device(options.device, DistributedContext())
+    # Checkpoint problems stop here, before any work.
+    loaded = load_model(model, dev, require=GEOGRAPH_KIND,
+                        refusal="a {kind!r}-only checkpoint; map needs a model trained end "
+                                "to end (geograph train --stage all)")
+    net, cfg = loaded.model, loaded.config
+    keep_labels = check_classes(options.classes, loaded.classes)
+    options = options.for_model(cfg)
+    if dev.type == "cpu" and options.all_cores:
+        set_cpu_threads()
+
+    stats = MapStats()
+    t0 = time.perf_counter()
+    inputs = read_map_input(src, options.split, options.limit, options.radius_m, options.views)
+    for note in inputs.notes:
+        progress.note(f"note: {note}")
+    stats.images = len(inputs.records) + len(inputs.skipped)
+    for item in inputs.skipped:
+        stats.skipped[skip_reason(item.reason)] += 1
+        progress.issue(f"{item.path}: {item.reason}")
+    require_images(inputs, src)
+    images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
+    stats.add_time("read", time.perf_counter() - t0)
+
+    store = PartialStore(partial_dir(out))
+    store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
+    detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels)
+    progress.start(len(images), sum(len(c.done) for c in store.load_detections())
+                   if options.resume else 0)
+
+    def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
+        return detect_images(detector, images, indices, options.batch_size, options.workers,
+                             options.chunk_images, on_progress=progress.advance,
+                             timer=stats.add_time)
+
+    result = run_map(
+        images, inputs.scenes, loaded.classes, detect,
+        lambda table, frame: ModelEdgeScorer(net, images, table, frame),
+        lambda table, frame: localise_detections(net, images, table, frame),
+        store, options, cfg.detector.fpn_channels, stats, progress.issue)
+    for message in single_view_messages(
+            [[i for i in s if result.ok_image[i]] for s in inputs.scenes], inputs.scene_names,
+            images):
+        progress.issue(message)
+
+    t1 = time.perf_counter()
+    written = write_layers(out, map_layers(result),
+                           overwrite=options.overwrite or options.resume,
+                           all_layers=options.all_layers)
+    viz_count = None
+    if options.viz is not None:
+        viz_count = write_map_viz(result, inputs.scenes, inputs.scene_names, options.viz,
+                                  progress.issue)
+    stats.add_time("write", time.perf_counter() - t1)
+    store.remove()
+    return MapRun(result, written, viz_count, stats)

@@ -1,0 +1,1 @@
+"""Training: the loop (Trainer), the two stages as tasks, and the scene dataset."""
