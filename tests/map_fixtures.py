@@ -111,10 +111,12 @@ class TruthRun:
         return localise_detections(self.model, self.images, table, frame)  # type: ignore[arg-type]
 
     def run(self, store_dir: Path, resume: bool = False, scene_batch: int = 4,
-            merge_radius_m: float = 1.5) -> MapResult:
+            merge_radius_m: float = 1.5, **options: object) -> MapResult:
+        """run_map with MapOptions(scene_batch, merge_radius_m, **options)."""
         store = PartialStore(store_dir)
         store.open({"test": 1}, resume)
         return run_map(self.images, self.scenes, ["tree"], self.detect, self.scorer_for,
-                       self.localise, store, MapOptions(scene_batch=scene_batch,
-                                                        merge_radius_m=merge_radius_m),
+                       self.localise, store,
+                       MapOptions(scene_batch=scene_batch, merge_radius_m=merge_radius_m,
+                                  **options),  # type: ignore[arg-type]
                        FEATURES)

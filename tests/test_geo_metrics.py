@@ -191,3 +191,19 @@ def test_counts_are_consistent_for_random_maps(n_pred: int, n_true: int, seed: i
         tlat, tlon = geo(true)
         d = haversine_m(plat, plon, tlat, tlon)
         assert not np.any((d <= max_dist) & (free | difficult))
+
+
+def test_duplicates_count_true_objects_claimed_by_two_or_more_predictions() -> None:
+    from geograph_cli.metrics.geo import count_duplicates
+
+    frame = LocalFrame(34.15, -118.14)
+    t_lat, t_lon = frame.to_geo(np.array([0.0, 20.0, 40.0]), np.array([0.0, 0.0, 0.0]))
+    # Two predictions on tree 0 (1 m and 3 m off), one on tree 1, one 6 m from tree 2.
+    p_lat, p_lon = frame.to_geo(np.array([1.0, -3.0, 20.5, 46.0]), np.zeros(4))
+    assert count_duplicates(p_lat, p_lon, t_lat, t_lon, max_dist_m=4.0) == 1
+    assert count_duplicates(p_lat, p_lon, t_lat, t_lon, max_dist_m=2.0) == 0
+    assert count_duplicates(p_lat, p_lon, t_lat, t_lon, np.array([True, False, False]),
+                            max_dist_m=4.0) == 0
+    m = map_metrics(p_lat, p_lon, np.ones(4), t_lat, t_lon)
+    assert m.duplicates == 1 and np.isclose(m.objects_per_true, 4 / 3)
+    assert m.to_dict()["duplicates"] == 1

@@ -36,7 +36,7 @@ def test_overlapping_scenes_merge_into_one_object_per_true_tree(street, tmp_path
     # The scenes overlap: most images are in several of them.
     appearances = np.bincount(np.concatenate(run.scenes))
     assert appearances.max() >= 3 and len(run.scenes) > 1
-    result = run.run(tmp_path / "partial")
+    result = run.run(tmp_path / "partial", association="scenes", min_views=1)
 
     seen = np.unique(run.instance)
     assert len(result.fused.east) == len(seen)
@@ -59,6 +59,25 @@ def test_overlapping_scenes_merge_into_one_object_per_true_tree(street, tmp_path
     # The stated uncertainty covers the error for nearly all objects.
     assert np.mean(errors <= 2.5 * result.fused.uncertainty_m) >= 0.9
     assert result.stats.objects == len(seen) and result.stats.scenes == len(run.scenes)
+
+
+@pytest.mark.parametrize("min_views", [1, 2])
+def test_window_association_maps_each_true_tree_once(street, tmp_path, min_views) -> None:
+    run = TruthRun(street, views=4)
+    result = run.run(tmp_path / "partial", min_views=min_views)
+    views = {i: len(np.unique(run.table.image[run.instance == i]))
+             for i in np.unique(run.instance)}
+    expected = [i for i, v in views.items() if v >= min_views]
+    assert min(views.values()) == 1  # the street has trees seen once: min_views matters
+    assert len(result.fused.east) == len(expected)
+    for k in range(len(result.fused.east)):
+        members = run.instance[result.labels == k]
+        assert len(np.unique(members)) == 1
+        assert len(members) == np.sum(run.instance == members[0])
+    assert np.all(result.labels[np.isin(run.instance, expected)] >= 0)
+    assert result.fused.expected_views is not None
+    assert np.all(result.fused.expected_views >= result.fused.n_views)
+    assert np.all(result.fused.score <= result.fused.detection_score + 1e-12)
 
 
 def test_associate_scene_never_joins_two_detections_of_one_image() -> None:

@@ -76,13 +76,19 @@ def test_map_writes_four_consistent_layers_in_wgs84(cli, city, tmp_path) -> None
     objects, dets, cams, rays = (layers[n] for n in ("objects", "detections", "cameras", "rays"))
     assert len(cams) == 8 and len(objects) > 0
     assert objects["id"].tolist() == list(range(len(objects)))
-    # Every detection belongs to a map object; the object's views are its detections' images.
-    assert set(dets["object_id"]) == set(objects["id"])
-    views = dets.groupby("object_id")["image"].nunique()
+    # A detection belongs to a map object, or to none when its object was seen in fewer
+    # than --min-views (2) images; an object's views are its detections' images.
+    linked = dets[dets["object_id"] >= 0]
+    assert set(linked["object_id"]) == set(objects["id"])
+    assert set(dets["object_id"]) <= set(objects["id"]) | {-1}
+    views = linked.groupby("object_id")["image"].nunique()
     assert (objects.set_index("id")["n_views"] == views).all()
+    assert (objects["n_views"] >= 2).all()
+    assert (objects["expected_views"] >= objects["n_views"]).all()
+    assert ((objects["score"] >= 0) & (objects["score"] <= 1)).all()
     assert (objects["uncertainty_m"] > 0).all()
     # A ray runs from its image's camera to its object.
-    assert len(rays) == len(dets)
+    assert len(rays) == len(linked)
     obj_xy = {i: (g.x, g.y) for i, g in zip(objects["id"], objects.geometry, strict=True)}
     cam_xy = {i: (g.x, g.y) for i, g in zip(cams["image"], cams.geometry, strict=True)}
     for oid, image, line in zip(rays["object_id"], rays["image"], rays.geometry, strict=True):

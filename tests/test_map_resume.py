@@ -27,12 +27,13 @@ def street(tmp_path_factory: pytest.TempPathFactory) -> Path:
 
 
 def test_interrupted_association_resumes_to_the_same_map(street, tmp_path) -> None:
-    whole = TruthRun(street, views=3).run(tmp_path / "whole", scene_batch=2)
+    whole = TruthRun(street, views=3).run(tmp_path / "whole", scene_batch=2,
+                                          association="scenes")
 
     run = TruthRun(street, views=3)
     run.fail_after = 2  # two scene batches are stored, then the run dies
     with pytest.raises(KeyboardInterrupt):
-        run.run(tmp_path / "part", scene_batch=2)
+        run.run(tmp_path / "part", scene_batch=2, association="scenes")
     store = PartialStore(tmp_path / "part")
     done, groups, _ = store.load_scenes()
     assert 0 < len(done) < len(run.scenes) and done == [0, 1, 2, 3]
@@ -40,12 +41,32 @@ def test_interrupted_association_resumes_to_the_same_map(street, tmp_path) -> No
 
     run.fail_after = None
     run.detect_calls = 0
-    resumed = run.run(tmp_path / "part", resume=True, scene_batch=2)
+    resumed = run.run(tmp_path / "part", resume=True, scene_batch=2, association="scenes")
     assert run.detect_calls == 0  # every image's detections came from disk
     np.testing.assert_array_equal(resumed.labels, whole.labels)
     np.testing.assert_allclose(resumed.fused.east, whole.fused.east)
     np.testing.assert_allclose(resumed.fused.north, whole.fused.north)
     np.testing.assert_allclose(resumed.fused.uncertainty_m, whole.fused.uncertainty_m)
+
+
+def test_interrupted_window_association_resumes_tile_by_tile(street, tmp_path) -> None:
+    tiles = {"tile_size_m": 30.0, "tile_margin_m": 60.0, "window_radius_m": 20.0}
+    whole = TruthRun(street).run(tmp_path / "whole", **tiles)
+
+    run = TruthRun(street)
+    run.fail_after = 3  # a few windows batches (one per tile here), then the run dies
+    with pytest.raises(KeyboardInterrupt):
+        run.run(tmp_path / "part", scene_batch=2, **tiles)
+    stored = PartialStore(tmp_path / "part").load_scene_groups()
+    assert 0 < len(stored) <= 3
+
+    run.fail_after = None
+    run.scorer_calls = 0
+    resumed = run.run(tmp_path / "part", resume=True, **tiles)
+    assert run.scorer_calls > 0
+    np.testing.assert_array_equal(resumed.labels, whole.labels)
+    np.testing.assert_allclose(resumed.fused.east, whole.fused.east)
+    np.testing.assert_allclose(resumed.fused.score, whole.fused.score)
 
 
 def test_resume_refuses_a_store_from_another_run(tmp_path) -> None:
@@ -61,7 +82,7 @@ def test_cli_resume_after_a_crash_matches_an_uninterrupted_run(cli, street, tmp_
                                                               monkeypatch) -> None:
     model = street.parent / "random.pt"
     common = ["--model", str(model), "--score-thr", "0.005", "--workers", "0", "--views", "3",
-              "--limit", "6"]
+              "--limit", "6", "--association", "scenes"]
     whole = tmp_path / "whole.gpkg"
     assert cli("map", street, "--out", whole, *common).code == 0
 

@@ -42,7 +42,10 @@ def map_table(ev: MapEvaluation, title: str) -> Table:
     """P/R/F1 and AP by score per distance threshold, with the error in the caption."""
     m = ev.metrics
     table = Table(title=f"{title}: {m.n_pred} predicted, {m.n_true} true objects "
-                        f"({m.n_difficult} difficult, ignored)")
+                        f"({m.n_difficult} difficult, ignored); "
+                        f"{_fmt(m.objects_per_true, 2)} objects per true object, "
+                        f"{m.duplicates} true objects with duplicates within "
+                        f"{m.duplicate_max_dist_m:g} m")
     for name in ("within", "TP", "FP", "FN", "precision", "recall", "F1", "AP"):
         table.add_column(name, justify="right")
     for t in m.thresholds:

@@ -133,17 +133,23 @@ def points_layer(lat: np.ndarray, lon: np.ndarray,
 def objects_layer(lat: np.ndarray, lon: np.ndarray, score: np.ndarray,
                   n_views: np.ndarray, uncertainty_m: np.ndarray,
                   class_name: str | Sequence[str] = "object",
-                  object_id: np.ndarray | None = None) -> gpd.GeoDataFrame:
-    """Map objects as Points: id, class, score, n_views, uncertainty_m (metres, NaN unknown)."""
+                  object_id: np.ndarray | None = None,
+                  extra: dict[str, np.ndarray] | None = None) -> gpd.GeoDataFrame:
+    """Map objects as Points: id, class, score, n_views, uncertainty_m (metres, NaN unknown),
+    then the extra columns (name -> (n,) values) in order."""
     n = len(np.atleast_1d(lat))
     ids = np.arange(n) if object_id is None else object_id
-    return points_layer(lat, lon, {
+    columns = {
         "id": _column(ids, n, np.int64, "id"),
         "class": _column(class_name, n, object, "class"),
         "score": _column(score, n, float, "score"),
         "n_views": _column(n_views, n, np.int64, "n_views"),
         "uncertainty_m": _column(uncertainty_m, n, float, "uncertainty_m"),
-    })
+    }
+    for name, values in (extra or {}).items():
+        values = np.asarray(values)
+        columns[name] = _column(values, n, values.dtype.type, name)
+    return points_layer(lat, lon, columns)
 
 
 def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,

@@ -1,4 +1,8 @@
-"""Stage B: which detections of a scene are one object.
+"""Stage B: which detections are one object.
+
+Two ways: over the whole map (``run_window_association``, the default: overlapping
+windows of nearby cameras scored by the GNN, one global clustering, see
+mapping.global_association), or scene by scene (below).
 
 The GNN scores every same-class pair of a scene's cached detections (``ModelEdgeScorer``,
 (n, n) probabilities); ``associate_scene`` clusters them (clustering.scene: connected
@@ -17,6 +21,7 @@ import torch
 from geograph_cli.clustering.scene import cluster_detections
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_batch
+from geograph_cli.mapping.global_association import CameraSet, WindowOptions, associate_map
 from geograph_cli.mapping.options import MapOptions
 from geograph_cli.mapping.store import PartialStore
 from geograph_cli.model.geograph import GeoGraphModel, node_geometry, node_inputs_from_features
@@ -96,6 +101,8 @@ def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
     for start in range(0, len(todo), options.scene_batch):
         batch = todo[start:start + options.scene_batch]
         # Scenes without detections need no GNN pass.
+        for s in batch:
+            per_scene[s] = capped_scene(per_scene[s], table.score, options.max_nodes)
         with_dets = [s for s in batch if len(per_scene[s])]
         probs = dict(zip(with_dets, scorer([per_scene[s] for s in with_dets]), strict=True))
         batch_groups, batch_scores = [], []
@@ -108,3 +115,45 @@ def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
         groups.extend(g for per in batch_groups for g in per)
         scores.extend(float(v) for per in batch_scores for v in per)
     return groups, np.asarray(scores, dtype=float)
+
+
+def capped_scene(dets: np.ndarray, det_score: np.ndarray, max_nodes: int) -> np.ndarray:
+    """A scene's detections, at most max_nodes: the highest-scoring ones (GNN memory is
+    quadratic in a scene's detections)."""
+    if len(dets) <= max_nodes:
+        return dets
+    return np.sort(dets[np.argsort(-det_score[dets], kind="stable")[:max_nodes]])
+
+
+def map_cameras(images: MapImages, frame: LocalFrame) -> CameraSet:
+    """The run's cameras in the map frame (positions from their GPS, metres)."""
+    east, north = frame.to_local(images.lat, images.lon)
+    pos = np.stack([np.atleast_1d(east), np.atleast_1d(north)], axis=1).reshape(-1, 2)
+    pinhole = np.array([c.get("kind") == "pinhole" for c in images.cameras], dtype=bool)
+    return CameraSet(pos, np.asarray(images.heading_deg, float), pinhole)
+
+
+def camera_hfov_deg(images: MapImages) -> np.ndarray:
+    """(M,) horizontal field of view per image, degrees; 360 for panoramas."""
+    return np.array([float(c.get("hfov_deg", 360.0)) if c.get("kind") == "pinhole" else 360.0
+                     for c in images.cameras])
+
+
+def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: DetectionTable,
+                           det_pos: np.ndarray, store: PartialStore, options: MapOptions
+                           ) -> list[np.ndarray]:
+    """Stage B over the whole map: window edge scores, one clustering per tile; each
+    finished tile is stored, so a resumed run skips it. Returns the map objects'
+    detection indices."""
+    window = WindowOptions(radius_m=options.window_radius_m, max_nodes=options.max_nodes,
+                           aggregate=options.edge_aggregate, tile_size_m=options.tile_size_m,
+                           tile_margin_m=options.tile_margin_m, batch=options.scene_batch)
+    done = store.load_scene_groups()
+
+    def save(tile: int, objects: list[np.ndarray]) -> None:
+        store.save_scenes(np.array([tile], np.int64), [objects],
+                          [np.array([float(table.score[g].mean()) for g in objects])])
+
+    assert options.cluster is not None and options.edge_thr is not None
+    return associate_map(cameras, table.image, table.score, det_pos, scorer, options.cluster,
+                         options.edge_thr, window, done, save)

@@ -123,3 +123,34 @@ def evidence_score(det_score_mean: np.ndarray, n_views: np.ndarray,
     ratio = np.where(n_views > 0, ratio, 0.0)
     excess = np.maximum(0.0, (np.asarray(residual_m) / position_sigma_m) ** 2 - 1.0)
     return np.asarray(det_score_mean) * np.sqrt(ratio) * np.exp(-0.5 * excess)
+
+
+def drop_objects(labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
+    """Labels (N,) with the objects not in the mask keep (K,) removed (their detections
+    -1) and the others renumbered 0..k-1 in order."""
+    new_id = np.cumsum(keep) - 1
+    out = np.where(labels >= 0, np.where(keep[np.maximum(labels, 0)],
+                                         new_id[np.maximum(labels, 0)], -1), -1)
+    return out.astype(np.int64)
+
+
+def score_by_evidence(labels: np.ndarray, obj_pos: np.ndarray, det_score_mean: np.ndarray,
+                      n_views: np.ndarray, det_image: np.ndarray, det_cam: np.ndarray,
+                      det_bearing_deg: np.ndarray, cam_pos: np.ndarray,
+                      cam_heading_deg: np.ndarray, cam_hfov_deg: np.ndarray,
+                      config: EvidenceConfig | None = None
+                      ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(score, expected_views, residual_m), (K,) each, for K objects.
+
+    labels (N,) object per detection; obj_pos (K, 2) metres; det_cam (N, 2) camera
+    positions; cam_* the mapped cameras (C,) that could have seen the objects.
+    """
+    config = config or EvidenceConfig()
+    max_range = config.max_range_m or visible_range_m(labels, det_image, det_cam, obj_pos,
+                                                      config.range_quantile)
+    expected = np.maximum(expected_views(obj_pos, cam_pos, cam_heading_deg, cam_hfov_deg,
+                                         max_range, config.edge_margin_deg), n_views)
+    residual = ray_residuals_m(labels, det_cam, det_bearing_deg, obj_pos)
+    score = evidence_score(det_score_mean, n_views, expected, residual,
+                           config.position_sigma_m)
+    return score, expected, residual

@@ -7,7 +7,7 @@ Positions are (east, north) metres in the map's metric frame.
 from __future__ import annotations
 
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 
@@ -33,7 +33,8 @@ class WindowOptions:
     most detections in one window (the GNN is quadratic in them); floor: window scores
     under it are not stored (they count as 0); aggregate: 'mean' or 'max' over the
     windows that hold a pair; tile_size_m: side of a tile (0: the map in one piece);
-    tile_margin_m: the overlap around a tile (None: 2 * radius_m + 40 m).
+    tile_margin_m: the overlap around a tile (None: 2 * radius_m + 40 m); batch: windows
+    per scorer call.
     """
 
     radius_m: float = 30.0
@@ -42,6 +43,7 @@ class WindowOptions:
     aggregate: str = "mean"
     tile_size_m: float = 0.0
     tile_margin_m: float | None = None
+    batch: int = 32
 
     @property
     def margin_m(self) -> float:
@@ -50,12 +52,14 @@ class WindowOptions:
 
 @dataclass
 class CameraSet:
-    """The mapped cameras: (C, 2) positions in metres, headings in degrees, and whether
-    each is a pinhole (perspective) camera."""
+    """The cameras: (C, 2) positions in metres, headings in degrees, whether each is a
+    pinhole (perspective) camera, and whether it takes part (None: all; an image that
+    could not be read joins no window)."""
 
     pos: np.ndarray
     heading_deg: np.ndarray
     pinhole: np.ndarray
+    usable: np.ndarray | None = None
 
 
 def tile_edges(tile: Tile, cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarray,
@@ -71,7 +75,7 @@ def tile_edges(tile: Tile, cameras: CameraSet, det_image: np.ndarray, det_score:
     counts = np.array([len(d) for d in dets_of_camera], dtype=np.int64)
     windows = [cap_window(w, counts, options.max_nodes) for w in windows]
     records = score_windows(scorer, windows, dets_of_camera, det_image, det_score,
-                            options.max_nodes, options.floor)
+                            options.max_nodes, options.floor, options.batch)
     keys, per_pair = camera_pair_windows(windows, len(cameras.pos))
     return aggregate_edges(records, det_image, keys, per_pair, len(cameras.pos),
                            options.aggregate)
@@ -114,7 +118,10 @@ def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarr
     """
     options = options or WindowOptions()
     done = done or {}
-    tiles = make_tiles(cameras.pos, options.tile_size_m, options.margin_m)
+    active = np.arange(len(cameras.pos)) if cameras.usable is None \
+        else np.flatnonzero(cameras.usable)
+    tiles = [replace(t, cameras=active[t.cameras])
+             for t in make_tiles(cameras.pos[active], options.tile_size_m, options.margin_m)]
     dets_of_camera = detections_by_camera(np.asarray(det_image), len(cameras.pos))
     taken = np.zeros(len(det_image), dtype=bool)
     objects: list[np.ndarray] = []

@@ -23,8 +23,12 @@ def map_layers(result: MapResult) -> dict[str, Any]:
     obj_lat, obj_lon = frame.to_geo(f.east, f.north) if len(f.east) else (np.zeros(0),
                                                                            np.zeros(0))
     obj_lat, obj_lon = np.atleast_1d(obj_lat), np.atleast_1d(obj_lon)
+    extra = {name: getattr(f, name) for name in ("expected_views", "residual_m",
+                                                 "detection_score")
+             if getattr(f, name) is not None}
     objects = objects_layer(obj_lat, obj_lon, f.score, f.n_views, f.uncertainty_m,
-                            names[f.class_index] if len(f.east) else [], np.arange(len(f.east)))
+                            names[f.class_index] if len(f.east) else [], np.arange(len(f.east)),
+                            extra)
     det_lat, det_lon = frame.to_geo(result.places.pos[:, 0], result.places.pos[:, 1]) \
         if len(table) else (np.zeros(0), np.zeros(0))
     det_images = [images.ids[i] for i in table.image]

@@ -11,7 +11,7 @@ All positions are (east, north) metres in one metric frame for the whole map.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
 from typing import TYPE_CHECKING
 
 import numpy as np
@@ -114,8 +114,10 @@ def _merge_close_objects(uf: _CannotLinkUnion, roots: np.ndarray, in_group: np.n
 @dataclass
 class FusedObjects:
     """One row per map object: position (east, north) metres, uncertainty_m (1-sigma
-    radial), n_views (distinct images), score (mean detection score), class index, and
-    triangulated (whether the bearing rays took part)."""
+    radial), n_views (distinct images), score (mean detection score until evidence
+    scoring replaces it), class index, triangulated (whether the bearing rays took part),
+    and from evidence scoring: expected_views (cameras that should see it), residual_m
+    (RMS distance to its rays) and detection_score (the mean detection score)."""
 
     east: np.ndarray
     north: np.ndarray
@@ -124,6 +126,14 @@ class FusedObjects:
     score: np.ndarray
     class_index: np.ndarray
     triangulated: np.ndarray
+    expected_views: np.ndarray | None = None
+    residual_m: np.ndarray | None = None
+    detection_score: np.ndarray | None = None
+
+    def take(self, keep: np.ndarray) -> FusedObjects:
+        """The objects at indices / mask keep, in that order."""
+        return FusedObjects(*(None if getattr(self, f.name) is None
+                              else getattr(self, f.name)[keep] for f in fields(self)))
 
 
 def view_covariance(cam: np.ndarray, pos: np.ndarray, range_sigma_frac: float,

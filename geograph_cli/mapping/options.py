@@ -15,10 +15,13 @@ from typing import Any
 from geograph_cli.model.geograph import GeoGraphConfig
 
 STAGES = ("read", "detect", "associate", "merge", "write")
+ASSOCIATIONS = ("windows", "scenes")
 
 
 # The settings that change the map; a resumed run must share them with the interrupted one.
-RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes")
+RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
+                   "association", "window_radius_m", "edge_aggregate", "max_nodes",
+                   "tile_size_m", "tile_margin_m", "min_views")
 
 
 @dataclass(frozen=True)
@@ -31,7 +34,13 @@ class MapOptions:
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
     and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
-    (how often partial results are stored). Output: all_layers (GeoJSON: a file per layer),
+    (how often partial results are stored). Association: 'windows' (default: every camera
+    with the cameras within window_radius_m, edge scores aggregated over windows by
+    edge_aggregate 'mean' | 'max', one global clustering, tile by tile when tile_size_m > 0
+    with tile_margin_m of overlap, None: 2 * window radius + 40 m) or 'scenes' (each scene
+    alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
+    of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
+    min_views images are dropped. Output: all_layers (GeoJSON: a file per layer),
     viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
     """
 
@@ -45,6 +54,13 @@ class MapOptions:
     classes: tuple[str, ...] | None = None
     chunk_images: int = 256
     scene_batch: int = 32
+    association: str = "windows"
+    window_radius_m: float = 30.0
+    edge_aggregate: str = "mean"
+    max_nodes: int = 256
+    tile_size_m: float = 0.0
+    tile_margin_m: float | None = None
+    min_views: int = 2
     split: str | None = None
     limit: int | None = None
     radius_m: float | None = None

@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -27,10 +27,18 @@ import numpy as np
 
 from geograph_cli.errors import UsageError
 from geograph_cli.geometry import LocalFrame
-from geograph_cli.mapping.associate import EdgeScorer, run_association_stage
+from geograph_cli.mapping.associate import (
+    EdgeScorer,
+    camera_hfov_deg,
+    map_cameras,
+    run_association_stage,
+    run_window_association,
+)
 from geograph_cli.mapping.detect import DetectionTable, MapImages
+from geograph_cli.mapping.evidence import drop_objects, score_by_evidence
+from geograph_cli.mapping.global_association import labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
-from geograph_cli.mapping.merge import merge_and_fuse
+from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
@@ -102,15 +110,43 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.scenes = sum(1 for s in scenes_ok if s)
     stats.single_view_scenes = sum(1 for s in scenes_ok if len(s) == 1)
     places = localise(table, frame)
-    groups, group_score = run_association_stage(scorer_for(table, frame), scenes_ok, table,
-                                                store, options)
-    t1 = time.perf_counter()
+    scorer = scorer_for(table, frame)
+    if options.association == "windows":
+        cameras = map_cameras(images, frame)
+        cameras.usable = ok
+        groups = run_window_association(scorer, cameras, table, places.pos, store, options)
+        t1 = time.perf_counter()
+        labels = labels_from_objects(groups, len(table))
+        fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
+                             table.label, table.image)
+    else:
+        groups, group_score = run_association_stage(scorer, scenes_ok, table, store, options)
+        t1 = time.perf_counter()
+        labels, fused = merge_and_fuse(groups, group_score, table, places,
+                                       options.merge_radius_m)
     stats.add_time("associate", t1 - t0)
-    labels, fused = merge_and_fuse(groups, group_score, table, places, options.merge_radius_m)
+    labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options)
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
     return MapResult(images, ok, table, places, labels, fused, frame, classes, stats)
+
+
+def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
+                   places: DetectionPlaces, images: MapImages, ok: np.ndarray,
+                   frame: LocalFrame, options: MapOptions) -> tuple[np.ndarray, FusedObjects]:
+    """Objects scored by their evidence (mapping.evidence); those seen in fewer than
+    options.min_views images dropped. Returns the new labels (N,) and objects."""
+    cameras = map_cameras(images, frame)
+    hfov = camera_hfov_deg(images)
+    pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)
+    score, expected, residual = score_by_evidence(
+        labels, pos, fused.score, fused.n_views, table.image, places.cam, places.bearing_deg,
+        cameras.pos[ok], cameras.heading_deg[ok], hfov[ok])
+    fused = replace(fused, score=score, expected_views=expected, residual_m=residual,
+                    detection_score=fused.score)
+    keep = fused.n_views >= options.min_views
+    return drop_objects(labels, keep), fused.take(keep)
 
 
 def single_view_messages(scenes: Sequence[Sequence[int]], names: Sequence[str],

@@ -126,6 +126,19 @@ class PartialStore:
                 scores.extend(z["score"].tolist())
         return done, groups, scores
 
+    def load_scene_groups(self) -> dict[int, list[np.ndarray]]:
+        """Scene (or tile) index -> its stored objects' members, for every stored scene."""
+        out: dict[int, list[np.ndarray]] = {}
+        for path in sorted(self.scene_dir.glob("*.npz")):
+            with np.load(path) as z:
+                members = np.split(z["members"], np.cumsum(z["members_per_object"])[:-1]) \
+                    if len(z["members_per_object"]) else []
+                counts = z["objects_per_scene"].tolist()
+                starts = np.cumsum([0] + counts)
+                for s, a, b in zip(z["scene"].tolist(), starts[:-1], starts[1:], strict=True):
+                    out[int(s)] = members[a:b]
+        return out
+
     def remove(self) -> None:
         shutil.rmtree(self.root, ignore_errors=True)
 

@@ -118,6 +118,14 @@ class MapMetrics:
     n_pred: int
     n_true: int
     n_difficult: int
+    duplicates: int = 0
+    duplicate_max_dist_m: float = 4.0
+
+    @property
+    def objects_per_true(self) -> float:
+        """Predicted objects per non-difficult true object (1 is ideal; above, duplicates
+        or false objects; below, misses)."""
+        return _ratio(self.n_pred, self.n_true - self.n_difficult)
 
     def at(self, max_dist_m: float) -> ThresholdMetrics:
         """The figures at one of the evaluated thresholds."""
@@ -128,6 +136,8 @@ class MapMetrics:
 
     def to_dict(self) -> dict[str, object]:
         return {"n_pred": self.n_pred, "n_true": self.n_true, "n_difficult": self.n_difficult,
+                "objects_per_true": self.objects_per_true, "duplicates": self.duplicates,
+                "duplicate_max_dist_m": self.duplicate_max_dist_m,
                 "thresholds": [t.to_dict() for t in self.thresholds],
                 "error_max_dist_m": self.error_max_dist_m, "error": self.error.to_dict()}
 
@@ -271,7 +281,34 @@ def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarr
                           float(max_dist))
     return MapMetrics(per_threshold, error_stats(at_max.tp_distances_m), float(max_dist),
                       len(np.atleast_1d(pred_lat)), len(at_max.true_difficult),
-                      int(np.sum(at_max.true_difficult)))
+                      int(np.sum(at_max.true_difficult)),
+                      count_duplicates(pred_lat, pred_lon, true_lat, true_lon, true_difficult,
+                                       float(max_dist)), float(max_dist))
+
+
+def count_duplicates(pred_lat: np.ndarray, pred_lon: np.ndarray, true_lat: np.ndarray,
+                     true_lon: np.ndarray, true_difficult: np.ndarray | None = None,
+                     max_dist_m: float = 4.0) -> int:
+    """True (non-difficult) objects that are the nearest true object of two or more
+    predictions within max_dist_m (haversine): the map's duplicates, in one number."""
+    pred_lat, pred_lon = _as_1d("pred_lat", pred_lat), _as_1d("pred_lon", pred_lon)
+    true_lat, true_lon = _as_1d("true_lat", true_lat), _as_1d("true_lon", true_lon)
+    if len(pred_lat) == 0 or len(true_lat) == 0:
+        return 0
+    difficult = np.zeros(len(true_lat), bool) if true_difficult is None \
+        else _as_1d("true_difficult", true_difficult, bool)
+    frame = LocalFrame.around(np.concatenate([pred_lat, true_lat]),
+                              np.concatenate([pred_lon, true_lon]))
+    pe, pn = frame.to_local(pred_lat, pred_lon)
+    te, tn = frame.to_local(true_lat, true_lon)
+    tree = cKDTree(np.column_stack([np.atleast_1d(te), np.atleast_1d(tn)]))
+    dist, nearest = tree.query(np.column_stack([np.atleast_1d(pe), np.atleast_1d(pn)]),
+                               distance_upper_bound=max_dist_m * _RADIUS_PAD + 0.01)
+    found = np.isfinite(dist)
+    near = nearest[found]
+    exact = haversine_m(pred_lat[found], pred_lon[found], true_lat[near], true_lon[near])
+    near = near[(exact <= max_dist_m) & ~difficult[near]]
+    return int(np.sum(np.bincount(near, minlength=len(true_lat)) >= 2))
 
 
 def precision_recall_curve(matching: Matching, pred_score: np.ndarray) -> PRCurve:

@@ -36,6 +36,27 @@ class _Warnings:
                 warn(f"{count - MAX_REPEATED_WARNINGS} more like '{kind}'")
 
 
+def _validate_association(association: str, window_radius: float, edge_aggregate: str,
+                          tile_size: float, tile_margin: float | None, min_views: int,
+                          max_nodes: int) -> None:
+    from geograph_cli.mapping.options import ASSOCIATIONS
+    from geograph_cli.mapping.windows import EDGE_AGGREGATIONS
+
+    if association not in ASSOCIATIONS:
+        raise UsageError(f"--association must be one of {', '.join(ASSOCIATIONS)} "
+                         f"(got {association!r})")
+    if edge_aggregate not in EDGE_AGGREGATIONS:
+        raise UsageError(f"--edge-aggregate must be one of {', '.join(EDGE_AGGREGATIONS)} "
+                         f"(got {edge_aggregate!r})")
+    positive("--window-radius", window_radius)
+    positive("--min-views", min_views)
+    positive("--max-nodes", max_nodes)
+    if not tile_size >= 0:
+        raise UsageError(f"--tile-size must not be negative (got {tile_size})")
+    if tile_margin is not None and not tile_margin >= 0:
+        raise UsageError(f"--tile-margin must not be negative (got {tile_margin})")
+
+
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
               limit: int | None, merge_radius: float, cluster: str | None, device: str) -> None:
@@ -101,6 +122,26 @@ def map_command(
                                             "are one."),
     cluster: str = typer.Option(None, "--cluster",
                                 help="cannot_link or cc (default: the model's)."),
+    association: str = typer.Option(
+        "windows", "--association",
+        help="windows: every camera with its neighbours within --window-radius, one "
+             "clustering over the whole map; scenes: each scene alone, then objects merged "
+             "within --merge-radius."),
+    window_radius: float = typer.Option(30.0, "--window-radius",
+                                        help="Window radius in metres (windows)."),
+    edge_aggregate: str = typer.Option(
+        "mean", "--edge-aggregate",
+        help="How a pair's scores from several windows combine: mean or max."),
+    tile_size: float = typer.Option(
+        0.0, "--tile-size", help="Associate tile by tile, squares of this side in metres "
+                                 "(0: the map in one piece)."),
+    tile_margin: float = typer.Option(
+        None, "--tile-margin", help="Overlap around each tile in metres (default "
+                                    "2 x window radius + 40)."),
+    min_views: int = typer.Option(2, "--min-views",
+                                  help="Drop objects seen in fewer images (1 keeps all)."),
+    max_nodes: int = typer.Option(256, "--max-nodes",
+                                  help="Most detections in one window or scene."),
     all_layers: bool = typer.Option(False, "--all-layers",
                                     help="GeoJSON: one file per layer beside OUT."),
     viz: Path = typer.Option(None, "--viz", help="Folder for one JPEG per scene with boxes "
@@ -111,6 +152,8 @@ def map_command(
     """Detect, associate and localise objects in every scene, then merge them into one map."""
     _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius,
               cluster, device)
+    _validate_association(association, window_radius, edge_aggregate, tile_size, tile_margin,
+                          min_views, max_nodes)
     existing_path("SRC", src)
     _check_targets(out, all_layers, overwrite, resume)
 
@@ -123,7 +166,9 @@ def map_command(
         cluster=cluster, merge_radius_m=merge_radius,
         classes=tuple(class_names) if class_names else None, split=split, limit=limit,
         radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
-        resume=resume, overwrite=overwrite)
+        resume=resume, overwrite=overwrite, association=association,
+        window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
+        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes)
     warnings = _Warnings()
 
     class Shown(MapProgress):
