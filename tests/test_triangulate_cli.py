@@ -10,7 +10,7 @@ import numpy as np
 import pyogrio
 import pytest
 
-from geograph_cli.bearings.triangulate import read_bearings_csv, read_points_csv
+from geograph_cli.bearings.readers import read_bearings_csv, read_points_csv
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
 

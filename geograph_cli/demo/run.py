@@ -241,9 +241,8 @@ def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
 
 def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     """Every stage on a fresh synthetic city under ``out`` (which must be empty)."""
-    from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.evaluation.map import evaluate_map, read_map_objects, truth_objects
-    from geograph_cli.evaluation.scene import evaluate_model, load_eval_model
+    from geograph_cli.evaluation.map import evaluate_map_file
+    from geograph_cli.evaluation.run import evaluate_run
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
@@ -264,18 +263,13 @@ def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     _timed(seconds, "map", t)
 
     t = time.perf_counter()
-    dataset = PreparedDataset.open(data)
-    map_eval = evaluate_map(read_map_objects(map_path), truth_objects(dataset, "test"))
-    loaded = load_eval_model(run)
-    model_eval = evaluate_model(loaded, dataset, "test", geometry=True)
-    summaries: dict[str, dict[str, float] | str] = {
-        "geometry": model_eval.evaluators["geometry"].summary(),
-        "appearance": "not given",
-        "ours": model_eval.evaluators["ours"].summary(),
-    }
+    # The same entry points as geograph eval --haversine and --model --baselines.
+    map_eval = evaluate_map_file(map_path, data, "test", 4.0)
+    scored = evaluate_run(run, data, "test", baselines=True)
     _timed(seconds, "eval", t)
     paths = {"world": world, "data": data, "run": run, "map": map_path}
-    return DemoResult(paths, map_eval, model_eval, summaries, loaded.classes, train, seconds)
+    return DemoResult(paths, map_eval, scored.runs["ours"], scored.summaries, scored.classes,
+                      train, seconds)
 
 
 def demo_payload(result: DemoResult, cfg: DemoConfig) -> dict[str, Any]:

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import typer
 
@@ -14,58 +14,6 @@ from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.clustering.scene import CLUSTER_METHODS
 from geograph_cli.errors import UsageError
 from geograph_cli.export.jsonfile import write_json
-
-if TYPE_CHECKING:  # torch / geopandas load when the command runs, not for --help
-    from geograph_cli.evaluation.scene import ModelEvaluation
-    from geograph_cli.model.loading import LoadedModel
-
-NOT_GIVEN = "not given"
-
-
-def _progress_evaluate(loaded: LoadedModel, dataset: Any, label: str, **kwargs: Any
-                       ) -> ModelEvaluation:
-    from geograph_cli.cli.progress import count_bar
-    from geograph_cli.evaluation.scene import evaluate_model
-
-    with count_bar(label) as update:
-        return evaluate_model(loaded, dataset, progress=update, **kwargs)
-
-
-def run_model(model: Path, data: Path, split: str | None, views: int | None,
-              score_thr: float, cluster: str | None, baselines: bool,
-              appearance_model: Path | None, scenes_per_batch: int = 2,
-              edge_thr: float | None = None
-              ) -> tuple[dict[str, ModelEvaluation], dict[str, dict[str, float] | str],
-                         list[str]]:
-    """Evaluate the model (and baselines) -> runs by method, summaries by method, classes."""
-    from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.evaluation.scene import load_eval_model
-
-    dataset = PreparedDataset.open(data)
-    loaded = load_eval_model(model)
-    common = {"split": split, "views": views, "score_thr": score_thr, "cluster": cluster,
-              "scenes_per_batch": scenes_per_batch, "edge_thr": edge_thr}
-    ours = _progress_evaluate(loaded, dataset, "eval", geometry=baselines, **common)
-    runs: dict[str, ModelEvaluation] = {"ours": ours}
-    summaries: dict[str, dict[str, float] | str] = {}
-    if baselines:
-        runs["geometry"] = ours
-        summaries["geometry"] = ours.evaluators["geometry"].summary()
-        if appearance_model is None:
-            summaries["appearance"] = NOT_GIVEN
-        else:
-            other = load_eval_model(appearance_model)
-            if other.config.metadata != "none":
-                warn(f"{appearance_model}: trained with --metadata {other.config.metadata}, "
-                     "so its row uses camera metadata too (train with --metadata none)")
-            app = _progress_evaluate(other, dataset, "appearance", **common)
-            app.evaluators["appearance"] = app.evaluators.pop("ours")
-            runs["appearance"] = app
-            summaries["appearance"] = app.evaluators["appearance"].summary()
-    summaries["ours"] = ours.evaluators["ours"].summary()
-    info(f"evaluated {loaded.path} on {ours.n_scenes} scene(s), {ours.n_views} view(s) of "
-         f"split {split or 'all'}")
-    return runs, summaries, loaded.classes
 
 
 def eval_command(
@@ -150,9 +98,15 @@ def eval_command(
         if plots is not None:
             written += haversine_plots(ev, plots)
     if model is not None:
-        runs, summaries, classes = run_model(model, data, split_name, views, score_thr, cluster,
-                                             baselines, appearance_model, scenes_per_batch,
-                                             edge_thr)
+        from geograph_cli.cli.progress import count_bar
+        from geograph_cli.evaluation.run import evaluate_run
+
+        done = evaluate_run(model, data, split_name, views, score_thr, cluster, baselines,
+                            appearance_model, scenes_per_batch, edge_thr, count_bar, warn)
+        runs, summaries, classes = done.runs, done.summaries, done.classes
+        first = runs["ours"]
+        info(f"evaluated {done.path} on {first.n_scenes} scene(s), {first.n_views} view(s) "
+             f"of split {split_name or 'all'}")
         print_table(methods_table(summaries, views, f"{model} on split {split}"))
         ours = summaries["ours"]
         if isinstance(ours, dict):

@@ -15,10 +15,7 @@ from geograph_cli.cli.validate import existing_path, output_dir, parse_size, pos
 from geograph_cli.errors import DataError, UsageError
 
 if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
-    from geograph_cli.data.index import PreparedDataset
     from geograph_cli.model.config import DetectorConfig
-    from geograph_cli.training.loop import TrainConfig
-    from geograph_cli.training.samples import SceneDataset
 
 PRESET_NAMES = "cpu, d0 ... d7"
 STAGES = ("all", "detector")
@@ -91,17 +88,12 @@ def train(
     """Train on a prepared dataset's train split, validating on val after every epoch."""
     from geograph_cli.cli.progress import loss_bar
     from geograph_cli.data.index import PreparedDataset
-    from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint, resolve_checkpoint
+    from geograph_cli.model.checkpoint import LAST_NAME
     from geograph_cli.model.geograph import GeoGraphConfig
-    from geograph_cli.runtime import (
-        DistributedContext,
-        close_distributed,
-        init_distributed,
-        pick_device,
-    )
-    from geograph_cli.training.loop import TrainConfig, Trainer, seed_everything
+    from geograph_cli.runtime import DistributedContext
+    from geograph_cli.training.loop import TrainConfig
+    from geograph_cli.training.run import TrainJob, train_run
     from geograph_cli.training.samples import AugmentConfig
-    from geograph_cli.training.tasks import DetectorTask, GeoGraphTask, build_task
 
     existing_path("--data", data)
     if stage not in STAGES:
@@ -139,45 +131,9 @@ def train(
                       max_views=max_views,
                       augment=AugmentConfig.off() if no_augment else AugmentConfig())
     logging.basicConfig(level=logging.INFO, format="%(message)s")
-    seed_everything(seed)
-    init_distributed(ctx)
-    try:
-        dev = pick_device(device, ctx)
-        wfile = None if weights is None else str(weights)
-        task: DetectorTask | GeoGraphTask
-        if resume:
-            # The run's own configs rebuild its model; only the budgets may change.
-            ckpt = load_checkpoint(out / LAST_NAME)
-            saved = TrainConfig.from_dict(ckpt.train_config)
-            cfg = replace(saved, epochs=epochs, max_steps=max_steps,
-                          time_budget_s=cfg.time_budget_s, workers=workers)
-            task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes,
-                              load_weights=False, seed=saved.seed)
-            det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
-        elif stage == "detector":
-            task = DetectorTask(det_cfg, classes, wfile)
-        else:
-            task = GeoGraphTask(model_cfg, classes, wfile, seed=seed)
-            if init_detector is not None:
-                source = resolve_checkpoint(init_detector)
-                task.init_detector(load_checkpoint(source), str(source))
-                info(f"detector initialised from {source}")
-        train_set, val_set = _datasets(dataset, cfg, det_cfg.image_size)
-        trainer = Trainer(task, cfg, train_set, val_set, out, dev, ctx,
-                          progress=loss_bar if ctx.is_main else None,
-                          extra={"classes": classes})
-        if resume:
-            trainer.resume_from(out / LAST_NAME)
-            info(f"resuming from epoch {trainer.epoch}, step {trainer.step}")
-        if ctx.is_main:
-            (out / "config.json").write_text(json.dumps(
-                {"model_kind": task.model_kind, "model": task.model_config(),
-                 "train": cfg.to_dict(), "classes": classes, "data": str(data)}, indent=2))
-        info(f"training stage '{stage}' on {len(train_set)} scenes "
-             f"({len(val_set)} for validation) on {dev}")
-        result = trainer.fit()
-    finally:
-        close_distributed()
+    job = TrainJob(data, dataset, out, model_cfg, cfg, device,
+                   None if weights is None else str(weights), init_detector, resume)
+    result = train_run(job, ctx, progress=loss_bar, note=info, warn=warn)
     if ctx.is_main:
         stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
                                       "seconds": round(result.seconds, 1),
@@ -188,27 +144,6 @@ def train(
     if result.interrupted:
         warn(f"interrupted: saved {out / LAST_NAME}; continue with --resume")
         raise typer.Exit(130)
-
-
-def _datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int]
-              ) -> tuple[SceneDataset, SceneDataset]:
-    """Train (augmented) and validation scene datasets; DataError without train scenes."""
-    from geograph_cli.training.samples import AugmentConfig, SceneDataset
-
-    train_scenes = dataset.scenes_in(cfg.train_split)
-    if not train_scenes:
-        raise DataError(f"no scenes in split '{cfg.train_split}' "
-                        "(run geograph group to make scenes)", path=dataset.root)
-    val_scenes = dataset.scenes_in(cfg.val_split)
-    if not val_scenes:
-        warn(f"no scenes in split '{cfg.val_split}': no validation, the last epoch is kept "
-             "as best")
-
-    def make(scenes: list, augment: AugmentConfig) -> SceneDataset:
-        return SceneDataset(scenes, dataset.cameras, dataset.annotations, dataset.image_path,
-                            dataset.classes, input_hw, augment, cfg.seed, cfg.max_views)
-
-    return make(train_scenes, cfg.augment), make(val_scenes, AugmentConfig.off())
 
 
 def register(app: typer.Typer) -> None:

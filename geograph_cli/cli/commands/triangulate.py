@@ -4,51 +4,18 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import geopandas as gpd
 import numpy as np
 import typer
 from rich.table import Table
 
-from geograph_cli.bearings.triangulate import (
-    NO_OBJECT,
-    BearingParams,
-    BearingTable,
-    GeoBearingMap,
-    map_bearings_geo,
-    read_bearings_csv,
-    read_points_csv,
-)
+from geograph_cli.bearings.run import LAYERS, triangulate_run
+from geograph_cli.bearings.triangulate import NO_OBJECT, BearingParams
 from geograph_cli.cli.console import info, stdout
 from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.errors import UsageError
-from geograph_cli.export import layer_paths, objects_layer, points_layer, rays_layer, write_layers
+from geograph_cli.export import layer_paths
 from geograph_cli.export.jsonfile import write_json
-from geograph_cli.metrics.geo import MapMetrics, map_metrics
-
-
-def _layers(table: BearingTable, mapped: GeoBearingMap, params: BearingParams
-            ) -> dict[str, gpd.GeoDataFrame]:
-    """objects, observations (at the camera) and rays (camera -> object, or to the depth /
-    the maximum range for a ray left unused)."""
-    result, frame = mapped.result, mapped.frame
-    objects = objects_layer(mapped.lat, mapped.lon, result.score, result.n_views,
-                            result.uncertainty_m)
-    observations = points_layer(table.lat, table.lon, {
-        "line": table.line, "camera": table.camera, "bearing": table.bearing_deg,
-        "depth": table.depth, "object_id": result.assignment})
-    cam_e, cam_n = frame.to_local(table.lat, table.lon)
-    b = np.radians(table.bearing_deg)
-    reach = np.where(np.isfinite(table.depth),
-                     np.minimum(table.depth * params.depth_scale, params.max_range_m),
-                     params.max_range_m)
-    end_e, end_n = cam_e + reach * np.sin(b), cam_n + reach * np.cos(b)
-    assigned = result.assignment != NO_OBJECT
-    end_e[assigned] = result.east[result.assignment[assigned]]
-    end_n[assigned] = result.north[result.assignment[assigned]]
-    end_lat, end_lon = frame.to_geo(end_e, end_n)
-    rays = rays_layer(table.lat, table.lon, end_lat, end_lon, result.assignment,
-                      {"line": table.line, "bearing": table.bearing_deg})
-    return {"objects": objects, "observations": observations, "rays": rays}
+from geograph_cli.metrics.geo import MapMetrics
 
 
 def metrics_table(metrics: MapMetrics) -> Table:
@@ -97,7 +64,7 @@ def triangulate(
     positive("--depth-scale", depth_scale)
     if min_views < 2:
         raise UsageError(f"--min-views must be at least 2 (got {min_views})")
-    for target in layer_paths(out, ["objects", "observations", "rays"], all_layers).values():
+    for target in layer_paths(out, list(LAYERS), all_layers).values():
         output_file(target, overwrite)
     if truth is not None:
         existing_path("--truth", truth)
@@ -107,14 +74,8 @@ def triangulate(
                            min_views=min_views, depth_scale=depth_scale,
                            single_view=single_view)
 
-    table = read_bearings_csv(bearings)
-    true_objects = read_points_csv(truth) if truth is not None else None
-    mapped = map_bearings_geo(table.lat, table.lon, table.bearing_deg, table.depth,
-                              table.camera, params)
-    result = mapped.result
-    written = write_layers(out, _layers(table, mapped, params), overwrite=overwrite,
-                           all_layers=all_layers)
-
+    run = triangulate_run(bearings, out, params, truth, all_layers, overwrite)
+    table, result, written = run.table, run.mapped.result, run.written
     views = np.bincount(result.n_views, minlength=2)
     info(f"{len(result)} object(s) from {len(table.lat)} observation(s) at "
          f"{len(np.unique(table.camera))} camera(s); "
@@ -123,12 +84,10 @@ def triangulate(
     info(f"wrote {', '.join(str(p) for p in written)}")
     payload: dict = {"bearings": str(bearings), "n_observations": len(table.lat),
                      "n_objects": len(result), "params": vars(params)}
-    if true_objects is not None:
-        metrics = map_metrics(mapped.lat, mapped.lon, result.score, true_objects.lat,
-                              true_objects.lon, true_objects.difficult)
-        stdout.print(metrics_table(metrics))
+    if run.metrics is not None:
+        stdout.print(metrics_table(run.metrics))
         payload["truth"] = str(truth)
-        payload["metrics"] = metrics.to_dict()
+        payload["metrics"] = run.metrics.to_dict()
     if json_out is not None:
         write_json(json_out, payload)
         info(f"wrote {json_out}")
