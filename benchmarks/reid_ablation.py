@@ -35,7 +35,14 @@ from geograph_cli.data.index import PreparedDataset
 from geograph_cli.evaluation.baselines import geometry_association
 from geograph_cli.evaluation.scene import SceneEvaluator, split_scenes
 from geograph_cli.model.batch import SceneBatch
-from geograph_cli.model.checkpoint import DETECTOR_KIND, load_checkpoint, resolve_checkpoint
+from geograph_cli.model.checkpoint import (
+    DETECTOR_KIND,
+    GEOGRAPH_KIND,
+    Checkpoint,
+    load_checkpoint,
+    resolve_checkpoint,
+    save_checkpoint,
+)
 from geograph_cli.model.config import DetectorConfig
 from geograph_cli.model.detector import DetectorOutput
 from geograph_cli.model.geograph import (
@@ -162,6 +169,9 @@ def main() -> None:
     ap.add_argument("--variants", nargs="+", default=["none", "paper", "relative"],
                     help="metadata encodings, each optionally with ,key=value overrides")
     ap.add_argument("--json", type=Path, help="also write the figures here")
+    ap.add_argument("--save-dir", type=Path,
+                    help="write each variant's model here as a checkpoint (VARIANT.pt) that "
+                         "geograph map / eval load")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
 
@@ -192,6 +202,12 @@ def main() -> None:
         seconds = time.perf_counter() - t
         print(f"{name}: {args.steps} steps in {seconds:.0f} s, re-ID loss "
               f"{np.mean(losses[:20]):.3f} -> {np.mean(losses[-20:]):.3f}", flush=True)
+        if args.save_dir is not None:
+            args.save_dir.mkdir(parents=True, exist_ok=True)
+            path = args.save_dir / f"{name.replace(',', '_').replace('=', '-')}.pt"
+            save_checkpoint(path, Checkpoint(GEOGRAPH_KIND, config.to_dict(),
+                                             model.state_dict(), classes=classes))
+            print(f"saved {path}", flush=True)
         for cluster in ("cc", "cannot_link"):
             rows.append({"model": f"GNN {name}", "cluster": cluster,
                          "train_s": round(seconds, 1), **score(model, val, classes, cluster)})

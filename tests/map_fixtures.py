@@ -43,13 +43,16 @@ def save_tiny_checkpoint(path: Path, model: GeoGraphModel, classes: list[str],
     return path
 
 
-def synth_data(root: Path, cameras: int, width: int, height: int, seed: int) -> Path:
-    """A prepared synthetic street (exact poses, no distractors) under root/data."""
+def synth_data(root: Path, cameras: int, width: int, height: int, seed: int,
+               gps_noise: float = 0.0, heading_noise: float = 0.0) -> Path:
+    """A prepared synthetic street (exact poses unless noise is asked for, no distractors)
+    under root/data."""
     from geograph_cli.cli.main import run
 
     for args in (["synth", root / "world", "--cameras", str(cameras), "--width", str(width),
-                  "--height", str(height), "--seed", str(seed), "--gps-noise", "0",
-                  "--heading-noise", "0", "--distractors", "0", "--val-fraction", "0",
+                  "--height", str(height), "--seed", str(seed), "--gps-noise", str(gps_noise),
+                  "--heading-noise", str(heading_noise), "--distractors", "0",
+                  "--val-fraction", "0",
                   "--test-fraction", "0"],
                  ["prepare", root / "world", "--out", root / "data"]):
         with pytest.raises(SystemExit) as exit_info:

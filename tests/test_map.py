@@ -36,7 +36,7 @@ def test_overlapping_scenes_merge_into_one_object_per_true_tree(street, tmp_path
     # The scenes overlap: most images are in several of them.
     appearances = np.bincount(np.concatenate(run.scenes))
     assert appearances.max() >= 3 and len(run.scenes) > 1
-    result = run.run(tmp_path / "partial", association="scenes", min_views=1)
+    result = run.run(tmp_path / "partial", association="scenes", min_views=1, refine=False)
 
     seen = np.unique(run.instance)
     assert len(result.fused.east) == len(seen)
@@ -64,7 +64,7 @@ def test_overlapping_scenes_merge_into_one_object_per_true_tree(street, tmp_path
 @pytest.mark.parametrize("min_views", [1, 2])
 def test_window_association_maps_each_true_tree_once(street, tmp_path, min_views) -> None:
     run = TruthRun(street, views=4)
-    result = run.run(tmp_path / "partial", min_views=min_views)
+    result = run.run(tmp_path / "partial", min_views=min_views, refine=False)
     views = {i: len(np.unique(run.table.image[run.instance == i]))
              for i in np.unique(run.instance)}
     expected = [i for i, v in views.items() if v >= min_views]
@@ -159,3 +159,29 @@ def test_read_model_input_refuses_truncated_and_unreadable_images(street, tmp_pa
     junk.write_bytes(b"not a picture")
     with pytest.raises(DataError, match="junk.jpg"):
         read_model_input(junk, (128, 256))
+
+
+@pytest.fixture(scope="module")
+def noisy_street(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    return synth_data(tmp_path_factory.mktemp("noisy"), cameras=16, width=512, height=256,
+                      seed=5, gps_noise=2.0, heading_noise=2.0)
+
+
+def _object_errors(result, run) -> np.ndarray:  # noqa: ANN001
+    lat, lon = result.frame.to_geo(result.fused.east, result.fused.north)
+    return np.array([haversine_m(lat[k], lon[k],
+                                 *run.truth[np.bincount(run.instance[result.labels == k]
+                                                        ).argmax()])
+                     for k in range(len(np.atleast_1d(lat)))])
+
+
+def test_refinement_moves_noisy_cameras_and_places_trees_closer(noisy_street, tmp_path):
+    run = TruthRun(noisy_street, views=4)
+    plain = run.run(tmp_path / "a", refine=False)
+    refined = run.run(tmp_path / "b", refine=True)
+    assert refined.camera_shift_m is not None and plain.camera_shift_m is None
+    # The cameras moved (GPS noise 2 m): the mean shift is a sizeable part of the noise.
+    assert 0.3 < refined.stats.camera_shift_m < 6.0
+    before, after = _object_errors(plain, run), _object_errors(refined, run)
+    assert len(after) >= len(before) - 2
+    assert np.mean(after) < np.mean(before)

@@ -114,6 +114,10 @@ def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
     table.add_row("objects", str(stats.objects))
     table.add_row("mean views per object",
                   "-" if stats.objects == 0 else f"{stats.mean_views:.2f}")
+    if not math.isnan(stats.camera_shift_m):  # the map was refined
+        table.add_row("refine: mean camera shift", f"{stats.camera_shift_m:.2f} m")
+        table.add_row("refine: detections left their object", str(stats.refine_outliers))
+        table.add_row("refine: cameras moved > 4 sigma", str(stats.refine_moved_beyond_4sigma))
     total = sum(stats.seconds.values())
     for stage, seconds in stats.seconds.items():
         table.add_row(f"time: {stage}", f"{seconds:.1f} s")

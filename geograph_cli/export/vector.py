@@ -173,13 +173,19 @@ def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,
 
 
 def cameras_layer(lat: np.ndarray, lon: np.ndarray, heading_deg: np.ndarray,
-                  image: Sequence[str]) -> gpd.GeoDataFrame:
-    """Camera positions as Points with heading (degrees clockwise from north) and image."""
+                  image: Sequence[str], extra: dict[str, np.ndarray] | None = None
+                  ) -> gpd.GeoDataFrame:
+    """Camera positions as Points with heading (degrees clockwise from north) and image,
+    then the extra columns (name -> (n,) values) in order."""
     n = len(np.atleast_1d(lat))
-    return points_layer(lat, lon, {
+    columns = {
         "image": _column(image, n, object, "image"),
         "heading": _column(heading_deg, n, float, "heading"),
-    })
+    }
+    for name, values in (extra or {}).items():
+        values = np.asarray(values)
+        columns[name] = _column(values, n, values.dtype.type, name)
+    return points_layer(lat, lon, columns)
 
 
 def rays_layer(cam_lat: np.ndarray, cam_lon: np.ndarray, end_lat: np.ndarray,

@@ -67,6 +67,57 @@ class ModelEdgeScorer:
         return [probs[s, :n, :n] for s, n in enumerate(sizes)]
 
 
+class GeometryEdgeScorer:
+    """Same-object probabilities from geometry alone: two detections' per-view ground
+    positions (flat ground + geo net, metres) closer than their joint uncertainty.
+
+    p = exp(-d^2 / 2 s^2), s^2 = position_sigma_m^2 + (range_frac * r_i)^2 + (range_frac *
+    r_j)^2 with r the detections' ranges from their cameras: GPS error of both cameras and
+    range error grow the tolerance. Pairs in one image score 0. No model needed.
+    """
+
+    def __init__(self, det_pos: np.ndarray, det_cam: np.ndarray, det_image: np.ndarray,
+                 position_sigma_m: float = 2.5, range_frac: float = 0.1) -> None:
+        self.pos = np.asarray(det_pos, float)
+        self.range = np.linalg.norm(self.pos - np.asarray(det_cam, float), axis=1)
+        self.image = np.asarray(det_image)
+        self.sigma2 = position_sigma_m ** 2
+        self.frac2 = range_frac ** 2
+
+    def __call__(self, scenes: list[np.ndarray]) -> list[np.ndarray]:
+        out = []
+        for dets in scenes:
+            p = self.pos[dets]
+            d2 = ((p[:, None, :] - p[None, :, :]) ** 2).sum(-1)
+            r2 = self.range[dets] ** 2
+            s2 = self.sigma2 + self.frac2 * (r2[:, None] + r2[None, :])
+            prob = np.exp(-0.5 * d2 / s2)
+            img = self.image[dets]
+            prob[img[:, None] == img[None, :]] = 0.0
+            out.append(prob)
+        return out
+
+
+EDGE_SOURCES = ("gnn", "geometry", "mean", "max")
+
+
+def combined_scorer(gnn: EdgeScorer, geometry: EdgeScorer, source: str) -> EdgeScorer:
+    """The edge scorer a map run uses: the GNN's, geometry's, or their mean or max."""
+    if source == "gnn":
+        return gnn
+    if source == "geometry":
+        return geometry
+    if source not in EDGE_SOURCES:
+        raise ValueError(f"edge source must be one of {EDGE_SOURCES}, got {source!r}")
+    reduce = np.add if source == "mean" else np.maximum
+
+    def score(scenes: list[np.ndarray]) -> list[np.ndarray]:
+        pairs = zip(gnn(scenes), geometry(scenes), strict=True)
+        return [reduce(a, b) / (2.0 if source == "mean" else 1.0) for a, b in pairs]
+
+    return score
+
+
 def associate_scene(edge_scores: np.ndarray, dets: np.ndarray, det_image: np.ndarray,
                     det_score: np.ndarray, method: str, threshold: float
                     ) -> tuple[list[np.ndarray], np.ndarray]:

@@ -36,10 +36,22 @@ def map_layers(result: MapResult) -> dict[str, Any]:
                                   np.atleast_1d(det_lat), np.atleast_1d(det_lon),
                                   names[table.label] if len(table) else [])
     ok = np.flatnonzero(result.ok_image)
-    cameras = cameras_layer(images.lat[ok], images.lon[ok], images.heading_deg[ok],
-                            [images.ids[i] for i in ok])
+    cam_lat, cam_lon, heading = images.lat, images.lon, images.heading_deg
+    extra = None
+    if result.camera_shift_m is not None and result.heading_shift_deg is not None:
+        east, north = frame.to_local(images.lat, images.lon)
+        cam_lat, cam_lon = frame.to_geo(np.atleast_1d(east) + result.camera_shift_m[:, 0],
+                                        np.atleast_1d(north) + result.camera_shift_m[:, 1])
+        cam_lat, cam_lon = np.atleast_1d(cam_lat), np.atleast_1d(cam_lon)
+        heading = (images.heading_deg + result.heading_shift_deg) % 360.0
+        extra = {"gps_lat": images.lat[ok], "gps_lon": images.lon[ok],
+                 "gps_heading": images.heading_deg[ok],
+                 "shift_m": np.hypot(*result.camera_shift_m[ok].T),
+                 "heading_shift_deg": result.heading_shift_deg[ok]}
+    cameras = cameras_layer(cam_lat[ok], cam_lon[ok], heading[ok],
+                            [images.ids[i] for i in ok], extra)
     has_obj = result.labels >= 0
-    rays = rays_layer(images.lat[table.image[has_obj]], images.lon[table.image[has_obj]],
+    rays = rays_layer(cam_lat[table.image[has_obj]], cam_lon[table.image[has_obj]],
                       obj_lat[result.labels[has_obj]], obj_lon[result.labels[has_obj]],
                       result.labels[has_obj],
                       {"image": np.array([images.ids[i] for i in table.image[has_obj]],

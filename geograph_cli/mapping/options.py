@@ -14,14 +14,16 @@ from typing import Any
 
 from geograph_cli.model.geograph import GeoGraphConfig
 
-STAGES = ("read", "detect", "associate", "merge", "write")
+STAGES = ("read", "detect", "associate", "refine", "merge", "write")
 ASSOCIATIONS = ("windows", "scenes")
+OBJECT_SCORES = ("evidence", "detections")
 
 
 # The settings that change the map; a resumed run must share them with the interrupted one.
 RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
-                   "tile_size_m", "tile_margin_m", "min_views")
+                   "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
+                   "gps_sigma_m", "heading_sigma_deg", "edges")
 
 
 @dataclass(frozen=True)
@@ -40,7 +42,13 @@ class MapOptions:
     with tile_margin_m of overlap, None: 2 * window radius + 40 m) or 'scenes' (each scene
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
-    min_views images are dropped. Output: all_layers (GeoJSON: a file per layer),
+    min_views images are dropped. object_score: 'evidence' (detection scores x views seen
+    against views expected x ray consistency, mapping.evidence) or 'detections' (the mean
+    detection score alone). refine: cameras and objects adjusted together after
+    association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
+    heading_sigma_deg. edges: where pair scores come from: 'gnn' (the model), 'geometry'
+    (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
+    'max'. Output: all_layers (GeoJSON: a file per layer),
     viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
     """
 
@@ -61,6 +69,11 @@ class MapOptions:
     tile_size_m: float = 0.0
     tile_margin_m: float | None = None
     min_views: int = 2
+    object_score: str = "evidence"
+    refine: bool = True
+    edges: str = "gnn"
+    gps_sigma_m: float = 2.0
+    heading_sigma_deg: float = 2.0
     split: str | None = None
     limit: int | None = None
     radius_m: float | None = None
@@ -99,6 +112,9 @@ class MapStats:
     single_view_scenes: int = 0
     objects: int = 0
     mean_views: float = float("nan")
+    refine_outliers: int = 0
+    refine_moved_beyond_4sigma: int = 0
+    camera_shift_m: float = float("nan")
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
 
     def add_time(self, stage: str, seconds: float) -> None:

@@ -26,3 +26,5 @@ class MapResult:
     frame: LocalFrame
     classes: list[str]
     stats: MapStats
+    camera_shift_m: np.ndarray | None = None  # (M, 2) refined minus GPS, metres
+    heading_shift_deg: np.ndarray | None = None  # (M,) refined minus compass, degrees

@@ -29,7 +29,9 @@ from geograph_cli.errors import UsageError
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.mapping.associate import (
     EdgeScorer,
+    GeometryEdgeScorer,
     camera_hfov_deg,
+    combined_scorer,
     map_cameras,
     run_association_stage,
     run_window_association,
@@ -40,6 +42,7 @@ from geograph_cli.mapping.global_association import labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
+from geograph_cli.mapping.refine import RefineError, RefineOptions, refine_map
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
 
@@ -110,7 +113,9 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.scenes = sum(1 for s in scenes_ok if s)
     stats.single_view_scenes = sum(1 for s in scenes_ok if len(s) == 1)
     places = localise(table, frame)
-    scorer = scorer_for(table, frame)
+    scorer = combined_scorer(scorer_for(table, frame),
+                             GeometryEdgeScorer(places.pos, places.cam, table.image),
+                             options.edges)
     if options.association == "windows":
         cameras = map_cameras(images, frame)
         cameras.usable = ok
@@ -125,26 +130,79 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
         labels, fused = merge_and_fuse(groups, group_score, table, places,
                                        options.merge_radius_m)
     stats.add_time("associate", t1 - t0)
-    labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options)
+    shifts = None
+    if options.refine and len(fused.east):
+        t2 = time.perf_counter()
+        stats.add_time("merge", t2 - t1)
+        labels, fused, places, shifts = refine_stage(labels, fused, table, places, images,
+                                                     options, stats, issue)
+        t1 = time.perf_counter()
+        stats.add_time("refine", t1 - t2)
+    labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options,
+                                   None if shifts is None else shifts[0])
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
-    return MapResult(images, ok, table, places, labels, fused, frame, classes, stats)
+    return MapResult(images, ok, table, places, labels, fused, frame, classes, stats,
+                     *(shifts or (None, None)))
+
+
+def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
+                 places: DetectionPlaces, images: MapImages, options: MapOptions,
+                 stats: MapStats, issue: Issue
+                 ) -> tuple[np.ndarray, FusedObjects, DetectionPlaces,
+                            tuple[np.ndarray, np.ndarray]]:
+    """Cameras and objects refined together (mapping.refine); detections beyond the gate
+    leave their objects. Returns labels, objects, the detections' refined places and the
+    per-image (camera shift (M, 2) m, heading shift (M,) deg)."""
+    pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)
+    try:
+        refined = refine_map(labels, pos, table, places, images,
+                             RefineOptions(sigma_gps_m=options.gps_sigma_m,
+                                           sigma_heading_deg=options.heading_sigma_deg))
+    except RefineError as exc:
+        issue(f"refine: {exc}: the map keeps the GPS poses")
+        n = len(images)
+        return labels, fused, places, (np.zeros((n, 2)), np.zeros(n))
+    stats.refine_outliers = int(refined.outlier.sum())
+    stats.refine_moved_beyond_4sigma = refined.moved_beyond_4sigma
+    if refined.moved_beyond_4sigma:
+        issue(f"refine: {refined.moved_beyond_4sigma} camera(s) moved more than 4 x "
+              f"--gps-sigma ({4 * options.gps_sigma_m:g} m) from their GPS position")
+    moved = np.hypot(*refined.camera_shift_m.T)
+    stats.camera_shift_m = float(np.mean(moved[np.unique(table.image)])) if len(table) \
+        else 0.0
+    kept = np.where(refined.outlier, -1, labels)
+    alive = np.bincount(kept[kept >= 0], minlength=len(pos)) > 0
+    kept = drop_objects(kept, alive)
+    new_places = DetectionPlaces(refined.det_pos, refined.det_cam, refined.det_bearing_deg)
+    refused = fuse_objects(kept, new_places.pos, new_places.cam, new_places.bearing_deg,
+                           table.score, table.label, table.image)
+    obj = refined.obj_pos[alive]
+    unc = refined.uncertainty_m[alive]
+    unc = np.where(np.isfinite(unc), unc, refused.uncertainty_m)
+    refused = replace(refused, east=obj[:, 0].copy(), north=obj[:, 1].copy(), uncertainty_m=unc)
+    return kept, refused, new_places, (refined.camera_shift_m, refined.heading_shift_deg)
 
 
 def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                    places: DetectionPlaces, images: MapImages, ok: np.ndarray,
-                   frame: LocalFrame, options: MapOptions) -> tuple[np.ndarray, FusedObjects]:
+                   frame: LocalFrame, options: MapOptions,
+                   camera_shift_m: np.ndarray | None = None
+                   ) -> tuple[np.ndarray, FusedObjects]:
     """Objects scored by their evidence (mapping.evidence); those seen in fewer than
-    options.min_views images dropped. Returns the new labels (N,) and objects."""
+    options.min_views images dropped. camera_shift_m (M, 2): refined minus GPS camera
+    positions, if refined. Returns the new labels (N,) and objects."""
     cameras = map_cameras(images, frame)
+    if camera_shift_m is not None:
+        cameras.pos = cameras.pos + camera_shift_m
     hfov = camera_hfov_deg(images)
     pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)
     score, expected, residual = score_by_evidence(
         labels, pos, fused.score, fused.n_views, table.image, places.cam, places.bearing_deg,
         cameras.pos[ok], cameras.heading_deg[ok], hfov[ok])
-    fused = replace(fused, score=score, expected_views=expected, residual_m=residual,
-                    detection_score=fused.score)
+    fused = replace(fused, score=score if options.object_score == "evidence" else fused.score,
+                    expected_views=expected, residual_m=residual, detection_score=fused.score)
     keep = fused.n_views >= options.min_views
     return drop_objects(labels, keep), fused.take(keep)
 

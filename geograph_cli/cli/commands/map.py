@@ -38,8 +38,8 @@ class _Warnings:
 
 def _validate_association(association: str, window_radius: float, edge_aggregate: str,
                           tile_size: float, tile_margin: float | None, min_views: int,
-                          max_nodes: int) -> None:
-    from geograph_cli.mapping.options import ASSOCIATIONS
+                          max_nodes: int, object_score: str) -> None:
+    from geograph_cli.mapping.options import ASSOCIATIONS, OBJECT_SCORES
     from geograph_cli.mapping.windows import EDGE_AGGREGATIONS
 
     if association not in ASSOCIATIONS:
@@ -48,6 +48,9 @@ def _validate_association(association: str, window_radius: float, edge_aggregate
     if edge_aggregate not in EDGE_AGGREGATIONS:
         raise UsageError(f"--edge-aggregate must be one of {', '.join(EDGE_AGGREGATIONS)} "
                          f"(got {edge_aggregate!r})")
+    if object_score not in OBJECT_SCORES:
+        raise UsageError(f"--object-score must be one of {', '.join(OBJECT_SCORES)} "
+                         f"(got {object_score!r})")
     positive("--window-radius", window_radius)
     positive("--min-views", min_views)
     positive("--max-nodes", max_nodes)
@@ -142,6 +145,21 @@ def map_command(
                                   help="Drop objects seen in fewer images (1 keeps all)."),
     max_nodes: int = typer.Option(256, "--max-nodes",
                                   help="Most detections in one window or scene."),
+    edges: str = typer.Option(
+        "gnn", "--edges",
+        help="Pair scores from gnn (the model), geometry (per-view positions alone), or "
+             "their mean or max."),
+    refine: bool = typer.Option(
+        True, "--refine/--no-refine",
+        help="Adjust camera positions and headings jointly with the objects they see."),
+    gps_sigma: float = typer.Option(2.0, "--gps-sigma",
+                                    help="GPS error of a camera, metres per axis (refine)."),
+    heading_sigma: float = typer.Option(2.0, "--heading-sigma",
+                                        help="Compass error of a camera, degrees (refine)."),
+    object_score: str = typer.Option(
+        "evidence", "--object-score",
+        help="evidence: detection score x views seen / expected x ray agreement; "
+             "detections: the mean detection score."),
     all_layers: bool = typer.Option(False, "--all-layers",
                                     help="GeoJSON: one file per layer beside OUT."),
     viz: Path = typer.Option(None, "--viz", help="Folder for one JPEG per scene with boxes "
@@ -153,7 +171,13 @@ def map_command(
     _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius,
               cluster, device)
     _validate_association(association, window_radius, edge_aggregate, tile_size, tile_margin,
-                          min_views, max_nodes)
+                          min_views, max_nodes, object_score)
+    from geograph_cli.mapping.associate import EDGE_SOURCES
+
+    if edges not in EDGE_SOURCES:
+        raise UsageError(f"--edges must be one of {', '.join(EDGE_SOURCES)} (got {edges!r})")
+    positive("--gps-sigma", gps_sigma)
+    positive("--heading-sigma", heading_sigma)
     existing_path("SRC", src)
     _check_targets(out, all_layers, overwrite, resume)
 
@@ -168,7 +192,9 @@ def map_command(
         radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
-        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes)
+        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
+        object_score=object_score, refine=refine, edges=edges, gps_sigma_m=gps_sigma,
+        heading_sigma_deg=heading_sigma)
     warnings = _Warnings()
 
     class Shown(MapProgress):

@@ -1,0 +1,121 @@
+"""Stage D: refine camera poses jointly with the objects they see (geometry.adjustment).
+
+After association every object's views are known, so each detection is a bearing from
+its camera to its object. A small bundle adjustment on those bearings (with the geo net's
+ranges as weak priors and the GPS / compass as priors on each camera) moves the cameras
+and objects to where the bearings of all cameras agree, which is how the map gets below
+the GPS noise. Detections whose bearing still misses its object by more than the gate
+leave the object.
+
+Positions are (east, north) metres in the map frame; bearings and headings are degrees
+clockwise from north.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from geograph_cli.geometry.adjustment import Refinement, RefineSettings, refine_cameras
+from geograph_cli.mapping.detect import DetectionTable, MapImages
+from geograph_cli.mapping.evidence import views_per_object
+from geograph_cli.mapping.localize import DetectionPlaces
+
+
+class RefineError(RuntimeError):
+    """The adjustment could not be solved (a degenerate block); the map keeps GPS poses."""
+
+
+@dataclass(frozen=True)
+class RefineOptions:
+    """sigma_gps_m: GPS sigma per axis (m); sigma_heading_deg: compass sigma (deg);
+    bearing_floor_deg and bearing_box_frac: a detection's bearing sigma is the larger of
+    the floor and this fraction of its box's angular width; outlier_gate in sigmas."""
+
+    sigma_gps_m: float = 2.0
+    sigma_heading_deg: float = 2.0
+    bearing_floor_deg: float = 0.5
+    bearing_box_frac: float = 0.1
+    outlier_gate: float = 3.0
+
+
+def box_angular_width_deg(table: DetectionTable, images: MapImages) -> np.ndarray:
+    """(N,) each box's horizontal angular width, degrees (model-input pixels x the image's
+    degrees per pixel: 360 / W for panoramas, hfov / W for pinholes, near the centre)."""
+    per_px = np.array([(float(c["hfov_deg"]) if c.get("kind") == "pinhole" else 360.0)
+                       / float(c["width"]) for c in images.cameras])
+    width = table.boxes_model[:, 2] - table.boxes_model[:, 0]
+    return np.abs(width) * per_px[table.image] if len(table) else np.zeros(0)
+
+
+@dataclass
+class RefinedMap:
+    """What refinement changes: per detection (N,) its camera's refined position (N, 2),
+    its bearing with the camera's heading shift, its per-view position moved with its
+    camera, and whether it left its object (outlier); per object (K,) position (K, 2) and
+    uncertainty_m; per image (M,) the camera shift (M, 2) m and heading shift, degrees."""
+
+    det_cam: np.ndarray
+    det_bearing_deg: np.ndarray
+    det_pos: np.ndarray
+    outlier: np.ndarray
+    obj_pos: np.ndarray
+    uncertainty_m: np.ndarray
+    camera_shift_m: np.ndarray
+    heading_shift_deg: np.ndarray
+    moved_beyond_4sigma: int
+    solution: Refinement | None  # None: no shared object, nothing was solved
+
+
+def _rotate_about(points: np.ndarray, centres: np.ndarray, delta_deg: np.ndarray
+                  ) -> np.ndarray:
+    """Points (N, 2) turned clockwise by delta_deg (N,) about centres (N, 2)."""
+    a = np.radians(delta_deg)
+    d = points - centres
+    # Clockwise in (east, north): a bearing b becomes b + delta.
+    east = d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a)
+    north = -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
+    return centres + np.stack([east, north], axis=1)
+
+
+def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
+               places: DetectionPlaces, images: MapImages, options: RefineOptions
+               ) -> RefinedMap:
+    """Refine the cameras (one per image) and objects of a map.
+
+    labels (N,) object per detection (-1 none); obj_pos (K, 2) the fused positions, the
+    starting point. Cameras are indexed by image; their GPS positions are the detections'
+    camera positions (places.cam).
+    """
+    n_img = len(images)
+    gps = np.zeros((n_img, 2))
+    gps[table.image] = places.cam
+    has = labels >= 0
+    rows = np.flatnonzero(has)
+    sigma = np.maximum(options.bearing_floor_deg,
+                       options.bearing_box_frac * box_angular_width_deg(table, images))
+    rng = np.linalg.norm(places.pos - places.cam, axis=1)
+    shared = views_per_object(labels, table.image) >= 2
+    if not shared.any():  # no camera sees an object another camera sees: nothing to adjust
+        zeros = np.zeros(len(labels), dtype=bool)
+        return RefinedMap(places.cam.copy(), places.bearing_deg.copy(), places.pos.copy(),
+                          zeros, obj_pos.copy(), np.full(len(obj_pos), np.inf),
+                          np.zeros((n_img, 2)), np.zeros(n_img), 0, None)
+    settings = RefineSettings(sigma_gps_m=options.sigma_gps_m,
+                              sigma_heading_deg=options.sigma_heading_deg,
+                              outlier_gate=options.outlier_gate)
+    try:
+        sol = refine_cameras(gps, table.image[rows], labels[rows], places.bearing_deg[rows],
+                             sigma[rows], obj_pos, rng[rows], settings)
+    except np.linalg.LinAlgError as exc:
+        raise RefineError(f"the adjustment did not solve ({exc})") from None
+    shift = sol.camera_shift_m
+    turn = sol.heading_shift_deg
+    det_cam = places.cam + shift[table.image]
+    det_pos = _rotate_about(places.pos + shift[table.image], det_cam, turn[table.image])
+    outlier = np.zeros(len(labels), dtype=bool)
+    outlier[rows] = sol.outlier
+    return RefinedMap(det_cam, places.bearing_deg + turn[table.image], det_pos, outlier,
+                      sol.object_positions, sol.uncertainty_m, shift, turn,
+                      sol.n_moved_beyond_4sigma, sol)
