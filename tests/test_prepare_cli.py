@@ -48,6 +48,13 @@ def test_existing_output_needs_overwrite(tmp_path: Path, cli) -> None:
     (out / "keep.txt").write_text("precious")
     res = cli("prepare", src, "--out", out)
     assert res.code == 2 and "--overwrite" in res.stderr and (out / "keep.txt").exists()
+    # --overwrite replaces only a prepared dataset: this folder is not one, so it stays.
+    res = cli("prepare", src, "--out", out, "--overwrite")
+    assert res.code == 2 and "not a prepared dataset" in res.stderr
+    assert (out / "keep.txt").read_text() == "precious"
+    (out / "keep.txt").unlink()
+    assert cli("prepare", src, "--out", out).code == 0
+    (out / "keep.txt").write_text("stale")
     res = cli("prepare", src, "--out", out, "--overwrite")
     assert res.code == 0 and not (out / "keep.txt").exists() and (out / INDEX_NAME).is_file()
 

@@ -25,7 +25,6 @@ import functools
 import json
 import math
 import re
-import struct
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +33,7 @@ from typing import Any
 from PIL import Image, UnidentifiedImageError
 from PIL.TiffImagePlugin import IFDRational
 
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS, PARSE_ERRORS, check_pixels
 from geograph_cli.data.records import CameraRecord
 from geograph_cli.data.xmp import XmpError, XmpGpsError, XmpPose, parse_xmp_pose
 from geograph_cli.errors import DataError
@@ -82,10 +82,7 @@ _GPS_SPEC: dict[int, tuple[str, str]] = {
     0x1E: ("GPSDifferential", "int"),
 }
 _POSITION_TAGS = {GPS_LAT_REF, GPS_LAT, GPS_LON_REF, GPS_LON}
-_PARSE_ERRORS = (
-    SyntaxError, ValueError, TypeError, KeyError, IndexError, OverflowError, struct.error,
-    OSError, UnicodeDecodeError,
-)  # fmt: skip
+_PARSE_ERRORS = PARSE_ERRORS  # what Pillow's EXIF and header parsers may raise
 
 
 @dataclass
@@ -181,11 +178,14 @@ def check_gps_types(gps_ifd: dict[int, Any], path: Path) -> None:
         )
 
 
-def read_image_metadata(path: Path) -> ImageMetadata:
+def read_image_metadata(path: Path, max_pixels: int | None = DEFAULT_MAX_PIXELS
+                        ) -> ImageMetadata:
     """Open an image header only: size, EXIF IFDs and XMP pose tags.
 
-    Raises DataError 'not an image' when Pillow cannot identify the file as a JPEG or PNG;
-    EXIF and XMP problems are recorded on the result, not raised.
+    Raises DataError 'not an image' when Pillow cannot identify the file as a JPEG or PNG,
+    'image too large' when its header claims more than max_pixels pixels (None: no cap),
+    'corrupt metadata' when Pillow fails on a header chunk (e.g. a PNG text chunk that
+    inflates past 1 MB); EXIF and XMP problems are recorded on the result, not raised.
     """
     try:
         with warnings.catch_warnings():
@@ -196,10 +196,17 @@ def read_image_metadata(path: Path) -> ImageMetadata:
                 fmt = image.format or ""
                 width, height = image.size
                 info = dict(image.info)
-    except (UnidentifiedImageError, Image.DecompressionBombError, OSError, SyntaxError) as exc:
-        raise DataError(f"not an image: {exc}", path, "not an image") from exc
+    except Image.DecompressionBombError as exc:
+        raise DataError(f"image too large: {exc}", path, "image too large") from None
+    except (UnidentifiedImageError, OSError, SyntaxError, EOFError) as exc:
+        raise DataError(f"not an image: {exc}", path, "not an image") from None
+    except _PARSE_ERRORS as exc:  # the one boundary around Pillow's header parsers
+        raise DataError(f"corrupt metadata: {type(exc).__name__}: {str(exc)[:200]}", path,
+                        "corrupt metadata") from None
     if fmt not in ("JPEG", "MPO", "PNG"):
         raise DataError(f"not an image: a {fmt} file, not a JPEG or PNG", path, "not an image")
+    if max_pixels is not None:
+        check_pixels(path, width, height, max_pixels)
     meta = ImageMetadata(path=path, format=fmt, width=width, height=height)
     raw_exif = info.get("exif")
     if raw_exif:
@@ -213,6 +220,8 @@ def read_image_metadata(path: Path) -> ImageMetadata:
             meta.xmp = parse_xmp_pose(packet)
         except XmpError as exc:
             meta.xmp_error = exc
+        except _PARSE_ERRORS as exc:
+            meta.xmp_error = XmpError(f"XMP packet does not parse ({type(exc).__name__})")
     return meta
 
 
@@ -292,7 +301,8 @@ def mapillary_true_heading(description: Any) -> float | None:
     try:
         data = json.loads(description)
         heading = float(data["MAPCompassHeading"]["TrueHeading"])
-    except (ValueError, KeyError, TypeError):
+    except (ValueError, KeyError, TypeError, OverflowError, RecursionError):
+        # OverflowError: a 400-digit number; RecursionError: JSON nested thousands deep.
         return None
     return heading % 360.0 if math.isfinite(heading) and 0 <= heading <= 360 else None
 
@@ -496,10 +506,11 @@ def _no_pose_error(meta: ImageMetadata) -> DataError:
     )
 
 
-def read_image_pose_notes(path: Path) -> tuple[CameraRecord, list[PoseNote]]:
+def read_image_pose_notes(path: Path, max_pixels: int | None = DEFAULT_MAX_PIXELS
+                          ) -> tuple[CameraRecord, list[PoseNote]]:
     """read_image_pose, also returning remarks on how the pose was read."""
     path = Path(path)
-    meta = read_image_metadata(path)
+    meta = read_image_metadata(path, max_pixels)
     if meta.exif_error is not None:
         raise meta.exif_error
     check_gps_types(meta.gps_ifd, path)
@@ -544,13 +555,14 @@ def read_image_pose_notes(path: Path) -> tuple[CameraRecord, list[PoseNote]]:
     return record, notes
 
 
-def read_image_pose(path: Path) -> CameraRecord:
+def read_image_pose(path: Path, max_pixels: int | None = DEFAULT_MAX_PIXELS) -> CameraRecord:
     """The pose of one photo from its own metadata (EXIF GPS, XMP GPano / GPS, Mapillary JSON).
 
     Returns a CameraRecord: lat, lon in degrees; heading_deg clockwise from true north (NaN
     when the file has none); heading_ref 'true', 'magnetic', 'track' or 'unknown'; camera an
     Equirectangular or Pinhole to_dict() in the file's stored pixels; source 'exif' or 'xmp'
     (where the position came from). Raises DataError with reason 'not an image',
-    'corrupt exif', 'malformed gps', 'no pose' or 'unsupported camera'.
+    'corrupt exif', 'corrupt metadata', 'image too large', 'malformed gps', 'no pose' or
+    'unsupported camera'.
     """
-    return read_image_pose_notes(path)[0]
+    return read_image_pose_notes(path, max_pixels)[0]

@@ -10,6 +10,11 @@ with image a path relative to the folder (or a bare file name when that is uniqu
 in degrees, heading in degrees clockwise from true north, camera 'equirectangular' or
 'pinhole', hfov_deg the pinhole's horizontal field of view, height_m the camera height above
 the ground in metres. The image file is still opened (header only) for its pixel size.
+
+A photo found through a symlink that leads outside the folder is skipped ('path outside
+dataset') unless ``ReadLimits(allow_absolute_paths=True)``; a photo whose header claims
+more than ``ReadLimits.max_pixels`` pixels is skipped ('image too large'); whatever
+Pillow raises on one photo's header skips that photo, never the run.
 """
 
 from __future__ import annotations
@@ -28,6 +33,7 @@ from geograph_cli.data.exif import (
     read_image_metadata,
     read_image_pose_notes,
 )
+from geograph_cli.data.imageinfo import PARSE_ERRORS, ReadLimits, resolve_inside
 from geograph_cli.data.records import CameraRecord, DatasetRecords, SkippedItem
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import Equirectangular, Pinhole
@@ -184,9 +190,10 @@ def read_sidecar(csv_path: Path) -> tuple[list[SidecarRow], list[DataError]]:
     return rows, errors
 
 
-def _sidecar_camera(row: SidecarRow, image: Path, notes: list[PoseNote]) -> dict[str, Any]:
+def _sidecar_camera(row: SidecarRow, image: Path, notes: list[PoseNote],
+                    max_pixels: int | None) -> dict[str, Any]:
     """The camera for a CSV row: its camera / hfov_deg columns, else the image's metadata."""
-    meta = read_image_metadata(image)
+    meta = read_image_metadata(image, max_pixels)
     if row.camera_kind == "equirectangular":
         return Equirectangular(meta.width, meta.height).to_dict()
     if row.hfov_deg is not None:
@@ -207,14 +214,15 @@ def _sidecar_camera(row: SidecarRow, image: Path, notes: list[PoseNote]) -> dict
     return Pinhole(meta.width, meta.height, DEFAULT_HFOV_DEG).to_dict()
 
 
-def _record_from_row(row: SidecarRow, image: Path, notes: list[PoseNote]) -> CameraRecord:
+def _record_from_row(row: SidecarRow, image: Path, notes: list[PoseNote],
+                     max_pixels: int | None) -> CameraRecord:
     record = CameraRecord(
         image_id=image.stem,
         image_path=str(image),
         lat=row.lat,
         lon=row.lon,
         heading_deg=row.heading_deg,
-        camera=_sidecar_camera(row, image, notes),
+        camera=_sidecar_camera(row, image, notes, max_pixels),
         split=row.split,
         heading_ref="true",
         source="csv",
@@ -269,15 +277,18 @@ def _image_id(image: Path, src: Path) -> str:
     return image.relative_to(src).with_suffix("").as_posix()
 
 
-def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None) -> DatasetRecords:
+def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None,
+                limits: ReadLimits | None = None) -> DatasetRecords:
     """Poses of every JPEG / PNG under src (recursive), from a sidecar CSV or image metadata.
 
     strict: raise the DataError of the first bad item (image or CSV row) instead of skipping
     it; by default bad items land in ``skipped`` with their reason and reading goes on.
+    limits: the pixel cap and whether symlinks may lead outside src (ReadLimits).
     Returns DatasetRecords with cameras (image_id = path relative to src without suffix) and
     notes (one line per kind of remark, with counts). Reads headers only.
     """
     src = Path(src)
+    limits = limits or ReadLimits()
     if not src.is_dir():
         raise DataError("not a folder", src, "not a folder")
     records = DatasetRecords()
@@ -342,14 +353,19 @@ def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None) ->
             )
             continue
         notes: list[PoseNote] = []
-        try:
+        try:  # the per-photo boundary
+            resolve_inside(src, image.relative_to(src).as_posix(), limits)
             row = rows_by_image.get(image)
             if row is not None:
-                record = _record_from_row(row, image, notes)
+                record = _record_from_row(row, image, notes, limits.max_pixels)
             else:
-                record, notes = read_image_pose_notes(image)
+                record, notes = read_image_pose_notes(image, limits.max_pixels)
         except DataError as exc:
             skip(image, exc)
+            continue
+        except PARSE_ERRORS as exc:  # a parser failure no narrower handler foresaw
+            skip(image, DataError(f"corrupt metadata: {type(exc).__name__}: {str(exc)[:200]}",
+                                  image, "corrupt metadata"))
             continue
         record.image_id = image_id
         seen_ids[image_id] = image

@@ -1,8 +1,10 @@
 """Reader for the Pasadena Multi-View ReID layout (VOC style, 360-degree Street View panoramas).
 
-Layout (DESIGN.md "What we know of the real data"):
-``Annotations/<id>.xml``, ``Images/<id>.jpg`` (often ``<panoid>_z2``), split files under
-``ImageSets/Main/`` and optionally pickled scene lists (``*.pkl``).
+Layout: ``Annotations/<id>.xml``, ``Images/<id>.jpg`` (often ``<panoid>_z2``; or
+``JPEGImages/``), split files under ``ImageSets/Main/`` (one image id per line) and
+optionally pickled scene lists (``*.pkl`` beside them or in ``ImageSets/``: a list of lists
+of image ids, or ``{split: [[ids], ...]}``). Every panorama is a full equirectangular
+360 x 180 degree Street View image taken from a car roof (camera height 3 m).
 
 Quirks handled here:
 - ``<yaw>`` is degrees in one version of the authors' code and radians in another. The unit
@@ -14,6 +16,17 @@ Quirks handled here:
 - The instance id is ``<ID>`` or ``<target>``; absent, ``None`` or -1 means no instance.
 - ``<location>`` is ``lat,lng`` or the text ``None``.
 - Split files and pickles may name images with or without the ``_z2`` zoom suffix.
+- ``<location>`` and ``<panocoords>`` longitudes in 180..360 (a 0..360 convention) are
+  wrapped to -180..180.
+
+Hostile files are refused one by one: an XML file that expat cannot parse (an unknown
+encoding included) or that holds values the reader cannot use (``<ID>inf</ID>``, an id
+beyond int64) is skipped and counted; ``<filename>`` must stay inside the image folder.
+Scene pickles are read by ``safe_unpickle``: no code (only list/tuple/str constructors,
+themselves restricted), at most ``MAX_PICKLE_BYTES``, containers nested at most
+``MAX_PICKLE_DEPTH`` deep (checked on the opcodes before anything is built: a deeply
+nested tuple would crash the interpreter when hashed), and at most ``MAX_SCENE_IDS``
+image ids once shared (memoised) lists are expanded.
 """
 
 from __future__ import annotations
@@ -21,12 +34,21 @@ from __future__ import annotations
 import io
 import math
 import pickle
+import pickletools
 import xml.etree.ElementTree as ET
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from geograph_cli.data.imageinfo import IMAGE_SUFFIXES, SkipLog, image_size
+from geograph_cli.data.imageinfo import (
+    IMAGE_SUFFIXES,
+    PARSE_ERRORS,
+    ReadLimits,
+    SkipLog,
+    image_size,
+    resolve_inside,
+    skip_reason,
+)
 from geograph_cli.data.records import (
     NO_INSTANCE,
     AnnotationRecord,
@@ -37,7 +59,11 @@ from geograph_cli.data.records import (
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import Equirectangular
 
-CAMERA_HEIGHT_M = 3.0  # Street View car roof camera (DESIGN.md)
+CAMERA_HEIGHT_M = 3.0  # the Street View car's roof camera, metres above the ground
+MAX_INSTANCE_ID = 2**63 - 1  # the index stores instance ids as int64
+MAX_PICKLE_BYTES = 16 * 2**20  # a scene list of 100,000 scenes is a few MB
+MAX_PICKLE_DEPTH = 8  # {split: [[ids]]} is 3 deep
+MAX_SCENE_IDS = 2_000_000  # image ids over all scenes of one pickle, shared lists expanded
 BOX_TOLERANCE_PX = 1.0  # VOC boxes are 1-based: xmax may equal the width
 SPLIT_NAMES = ("train", "val", "test")
 SOURCE = "pasadena"
@@ -94,26 +120,40 @@ def parse_latlon(text: str | None) -> tuple[float, float] | None:
     lat, lon = float(parts[0]), float(parts[1])
     if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 360.0) or math.isnan(lat + lon):
         raise ValueError(f"coordinates out of range: {text!r}")
-    return lat, lon
+    return lat, (lon - 360.0 if lon > 180.0 else lon)
 
 
 def parse_instance_id(obj: ET.Element) -> int:
-    """``<ID>`` or else ``<target>`` as an int; NO_INSTANCE when absent, 'None' or -1."""
+    """``<ID>`` or else ``<target>`` as an int; NO_INSTANCE when absent, 'None' or negative.
+
+    ValueError for text that is not an integer ('7.5', 'inf', 'x') or one beyond int64.
+    """
     text = _text(obj, "ID")
     if text is None:
         text = _text(obj, "target")
     if text is None or text in ("", "None", "none", "null"):
         return NO_INSTANCE
-    value = float(text)
-    if value != int(value):
-        raise ValueError(f"instance id {text!r} is not an integer")
-    return NO_INSTANCE if int(value) < 0 else int(value)
+    try:
+        value = int(text)
+    except ValueError:
+        number = float(text)  # '7.0', '1e3'; ValueError for anything else
+        if not math.isfinite(number) or number != int(number):
+            raise ValueError(f"instance id {text[:40]!r} is not an integer") from None
+        value = int(number)
+    if value > MAX_INSTANCE_ID:
+        raise ValueError(f"instance id {text[:40]!r} is beyond int64")
+    return NO_INSTANCE if value < 0 else value
 
 
-def _find_image(image_dir: Path, filename: str | None, xml_stem: str) -> Path | None:
+def _find_image(image_dir: Path, filename: str | None, xml_stem: str,
+                limits: ReadLimits) -> Path | None:
+    """The image of one XML file: <filename>, else <stem>[_z2].jpg/.jpeg/.png; None if absent.
+
+    DataError 'path outside dataset' when <filename> leads outside image_dir.
+    """
     candidates = []
-    if filename:
-        candidates.append(image_dir / filename)
+    if filename and image_dir.is_dir():
+        candidates.append(resolve_inside(image_dir, filename, limits))
     stems = [xml_stem, f"{zoom_key(xml_stem)}_z2", zoom_key(xml_stem)]
     candidates += [image_dir / f"{s}{ext}" for s in stems for ext in (".jpg", ".jpeg", ".png")]
     return next((c for c in candidates if c.is_file()), None)
@@ -153,12 +193,22 @@ def _parse_objects(root: ET.Element, xml_path: Path, log: SkipLog) -> list[_RawO
     return objects
 
 
-def _parse_xml(xml_path: Path, image_dir: Path, log: SkipLog) -> _RawImage | None:
+def _parse_xml(xml_path: Path, image_dir: Path, log: SkipLog,
+               limits: ReadLimits) -> _RawImage | None:
+    """One annotation file; the per-file boundary: whatever expat or a value conversion
+    raises on a crafted file skips that file (and only its own skip entries are kept)."""
+    mark = len(log.items)
     try:
-        root = ET.parse(xml_path).getroot()
-    except (ET.ParseError, OSError) as exc:
-        log.skip(xml_path, f"XML does not parse: {exc}")
+        return _parse_xml_file(xml_path, image_dir, log, limits)
+    except PARSE_ERRORS as exc:  # ParseError, LookupError (unknown encoding), ...
+        del log.items[mark:]
+        log.skip(xml_path, f"XML does not parse: {type(exc).__name__}: {str(exc)[:200]}")
         return None
+
+
+def _parse_xml_file(xml_path: Path, image_dir: Path, log: SkipLog,
+                    limits: ReadLimits) -> _RawImage | None:
+    root = ET.parse(xml_path).getroot()
     try:
         coords = parse_latlon(_text(root, "panocoords"))
         yaw_text = _text(root, "yaw")
@@ -170,14 +220,18 @@ def _parse_xml(xml_path: Path, image_dir: Path, log: SkipLog) -> _RawImage | Non
         missing = "<panocoords>" if coords is None else "<yaw>"
         log.skip(xml_path, f"image without pose: no {missing}")
         return None
-    image_file = _find_image(image_dir, _text(root, "filename"), xml_path.stem)
+    try:
+        image_file = _find_image(image_dir, _text(root, "filename"), xml_path.stem, limits)
+    except DataError as exc:
+        log.skip(xml_path, skip_reason(exc))
+        return None
     if image_file is None:
         log.skip(xml_path, f"image file missing: {_text(root, 'filename') or xml_path.stem}")
         return None
     try:
-        size = image_size(image_file)
+        size = image_size(image_file, limits.max_pixels)
     except DataError as exc:
-        log.skip(image_file, exc.reason)
+        log.skip(image_file, skip_reason(exc))
         return None
     xml_size = None
     size_elem = root.find("size")
@@ -185,7 +239,7 @@ def _parse_xml(xml_path: Path, image_dir: Path, log: SkipLog) -> _RawImage | Non
         try:
             xml_size = (int(float(_text(size_elem, "width") or "")),
                         int(float(_text(size_elem, "height") or "")))
-        except ValueError:
+        except (ValueError, OverflowError):  # OverflowError: 'inf'
             xml_size = None
     raw = _RawImage(xml_path.stem, xml_path, image_file, coords[0], coords[1], yaw, size, xml_size)
     raw.objects = _parse_objects(root, xml_path, log)
@@ -218,31 +272,175 @@ def _clip_box(box: tuple[float, float, float, float], width: int, height: int
     return (max(0.0, xmin), max(0.0, ymin), min(float(width), xmax), min(float(height), ymax))
 
 
+def _restricted_str(value: object = "", encoding: object = None, errors: object = None) -> str:
+    """str() as a pickle may call it: of a string, or bytes with an encoding; nothing else.
+
+    (str() of a container would print it, expanding every shared reference.)
+    """
+    if isinstance(value, str) and encoding is None and errors is None:
+        return value
+    if isinstance(value, bytes | bytearray) and isinstance(encoding, str) and (
+            errors is None or isinstance(errors, str)):
+        return str(value, encoding, errors or "strict")
+    raise pickle.UnpicklingError("refused str() call: only str(text) or str(bytes, encoding)")
+
+
+def _restricted_container(kind: type) -> object:
+    def build(items: object = ()) -> object:
+        if not isinstance(items, list | tuple | str):
+            raise pickle.UnpicklingError(f"refused {kind.__name__}() of a "
+                                         f"{type(items).__name__}")
+        return kind(items)
+
+    return build
+
+
 class _SceneUnpickler(pickle.Unpickler):
     """Unpickles plain containers of strings only: every global except list/tuple/str is refused.
 
     Plain lists, tuples, dicts and strings are built by opcodes and need no global at all,
-    so refusing find_class for anything else forbids running code from a crafted pickle.
+    so refusing find_class for anything else forbids running code from a crafted pickle;
+    the three allowed names are stand-ins that accept only strings and plain containers.
     """
 
     ALLOWED = {("builtins", "list"), ("builtins", "tuple"), ("builtins", "str"),
                ("__builtin__", "list"), ("__builtin__", "tuple"), ("__builtin__", "str")}
+    _BUILDERS = {"list": _restricted_container(list), "tuple": _restricted_container(tuple),
+                 "str": _restricted_str}
 
     def find_class(self, module: str, name: str):  # noqa: ANN201 - pickle's signature
         if (module, name) in self.ALLOWED:
-            return {"list": list, "tuple": tuple, "str": str}[name]
+            return self._BUILDERS[name]
         raise pickle.UnpicklingError(
             f"refused global {module}.{name} (only list/tuple/str allowed)")
 
+    def persistent_load(self, pid: object):  # noqa: ANN201 - pickle's signature
+        raise pickle.UnpicklingError("refused persistent id")
+
+
+class _Depth:
+    """The nesting depth of one object being built (shared by the stack and the memo)."""
+
+    __slots__ = ("value",)
+
+    def __init__(self, value: int = 0) -> None:
+        self.value = value
+
+
+_MARK = object()
+# Opcodes that build one container from the items above the topmost MARK.
+_FROM_MARK = {"LIST", "TUPLE", "DICT", "FROZENSET", "INST", "OBJ"}
+# Opcodes that add the items above the topmost MARK to the container below it.
+_ADD_FROM_MARK = {"APPENDS", "SETITEMS", "ADDITEMS"}
+
+
+def check_pickle_shape(data: bytes, max_depth: int = MAX_PICKLE_DEPTH) -> None:
+    """Refuse (pickle.UnpicklingError) a pickle nested deeper than max_depth.
+
+    Walks the opcodes with pickletools.genops, which builds nothing, and follows how deep
+    each object on the unpickler's stack (and in its memo) would be. The C unpickler
+    builds any depth, but hashing a tuple nested 200,000 deep (as a dict key) overflows
+    the C stack and kills the interpreter, so this must happen before pickle.loads.
+    """
+    stack: list[object] = []
+    memo: dict[object, _Depth] = {}
+
+    def pop_mark() -> list[_Depth]:
+        items: list[_Depth] = []
+        while stack:
+            item = stack.pop()
+            if item is _MARK:
+                return items
+            items.append(item)  # type: ignore[arg-type]
+        raise pickle.UnpicklingError("pickle has no MARK where one is needed")
+
+    def pop(n: int) -> list[_Depth]:
+        if len(stack) < n or any(item is _MARK for item in stack[len(stack) - n:]):
+            raise pickle.UnpicklingError("pickle stack underflow")
+        items = stack[len(stack) - n:]
+        del stack[len(stack) - n:]
+        return items  # type: ignore[return-value]
+
+    def deeper(items: list[_Depth]) -> int:
+        depth = 1 + max((item.value for item in items), default=0)
+        if depth > max_depth:
+            raise pickle.UnpicklingError(f"pickle nested deeper than {max_depth} levels")
+        return depth
+
+    marks = 0
+    try:
+        for opcode, arg, _ in pickletools.genops(data):
+            name = opcode.name
+            if name == "MARK":
+                marks += 1
+                if marks > max_depth + 2:
+                    raise pickle.UnpicklingError(f"pickle nested deeper than {max_depth} levels")
+                stack.append(_MARK)
+            elif name in _FROM_MARK:
+                marks -= 1
+                stack.append(_Depth(deeper(pop_mark())))
+            elif name in _ADD_FROM_MARK:
+                marks -= 1
+                items = pop_mark()
+                target = pop(1)[0]
+                target.value = max(target.value, deeper(items))
+                stack.append(target)
+            elif name in ("APPEND", "SETITEM"):
+                items = pop(1 if name == "APPEND" else 2)
+                target = pop(1)[0]
+                target.value = max(target.value, deeper(items))
+                stack.append(target)
+            elif name in ("TUPLE1", "TUPLE2", "TUPLE3"):
+                stack.append(_Depth(deeper(pop(int(name[-1])))))
+            elif name in ("EMPTY_LIST", "EMPTY_DICT", "EMPTY_TUPLE", "EMPTY_SET"):
+                stack.append(_Depth(1))
+            elif name in ("PUT", "BINPUT", "LONG_BINPUT", "MEMOIZE"):
+                top = pop(1)[0]
+                memo[len(memo) if name == "MEMOIZE" else arg] = top
+                stack.append(top)
+            elif name in ("GET", "BINGET", "LONG_BINGET"):
+                stack.append(memo.get(arg, _Depth(0)))
+            elif name == "POP_MARK":
+                marks -= 1
+                pop_mark()
+            elif name == "DUP":
+                stack.append(pop(1)[0])
+                stack.append(stack[-1])
+            elif name == "STOP":
+                break
+            else:  # scalars, globals, REDUCE, BUILD, NEWOBJ, FRAME, PROTO, ...
+                before = [s for s in opcode.stack_before if s is not pickletools.markobject]
+                args = pop(len(before))
+                stack.extend(_Depth(deeper(args) if args else 0)
+                             for _ in opcode.stack_after)
+    except ValueError as exc:  # genops: an unknown opcode, truncated data
+        raise pickle.UnpicklingError(f"not a valid pickle ({exc})") from None
+
 
 def safe_unpickle(data: bytes) -> object:
-    """Unpickle data allowing only builtins list/tuple/str; UnpicklingError otherwise."""
+    """Unpickle data allowing only builtins list/tuple/str; UnpicklingError otherwise.
+
+    Refuses a pickle over MAX_PICKLE_BYTES or nested deeper than MAX_PICKLE_DEPTH before
+    anything is built (check_pickle_shape).
+    """
+    if len(data) > MAX_PICKLE_BYTES:
+        raise pickle.UnpicklingError(f"pickle of {len(data)} bytes is over the "
+                                     f"{MAX_PICKLE_BYTES // 2**20} MiB limit for a scene list")
+    check_pickle_shape(data)
     return _SceneUnpickler(io.BytesIO(data), encoding="utf-8").load()
 
 
-def _as_id_list(group: object) -> list[str] | None:
+def _as_id_list(group: object, budget: list[int]) -> list[str] | None:
+    """A scene's image ids, or None if it is not a list of strings.
+
+    budget: [ids still allowed]; DataError once the pickle's scenes exceed MAX_SCENE_IDS.
+    """
     if not isinstance(group, list | tuple) or not group:
         return None
+    budget[0] -= len(group)
+    if budget[0] < 0:
+        raise DataError(f"pickle holds over {MAX_SCENE_IDS:,} image ids (shared lists "
+                        "expanded)", reason="bad scene pickle: too many image ids")
     ids = []
     for item in group:
         if isinstance(item, bytes):
@@ -264,22 +462,31 @@ def read_scene_pickle(path: Path) -> list[tuple[str, list[str]]]:
     Raises DataError for a refused or unexpected pickle.
     """
     try:
-        obj = safe_unpickle(path.read_bytes())
-    except (pickle.UnpicklingError, EOFError, ValueError, TypeError, AttributeError,
-            IndexError, KeyError, UnicodeDecodeError, OSError) as exc:
-        raise DataError(f"pickle refused or unreadable: {exc}", path=path,
-                        reason=f"bad scene pickle: {exc}") from exc
+        with open(path, "rb") as handle:
+            data = handle.read(MAX_PICKLE_BYTES + 1)
+        obj = safe_unpickle(data)
+    except (pickle.UnpicklingError, *PARSE_ERRORS) as exc:
+        # The restricted stand-ins run no code, but a crafted pickle can still make them
+        # (or the unpickler) raise almost anything: str(b'a', 'nosuch') is a LookupError.
+        detail = f"{type(exc).__name__}: {str(exc)[:200]}"
+        raise DataError(f"pickle refused or unreadable: {detail}", path=path,
+                        reason=f"bad scene pickle: {detail}") from None
     groups: list[tuple[str, object]]
     if isinstance(obj, dict):
-        groups = [(str(k), g) for k, v in obj.items() if isinstance(v, list | tuple) for g in v]
+        groups = [(k if isinstance(k, str) else "", g) for k, v in obj.items()
+                  if isinstance(v, list | tuple) for g in v]
     elif isinstance(obj, list | tuple):
         groups = [(_split_from_name(path.stem), g) for g in obj]
     else:
         raise DataError("pickle holds neither a list of scenes nor {split: scenes}", path=path,
                         reason="bad scene pickle: not a list of scenes")
     scenes = []
+    budget = [MAX_SCENE_IDS]
     for split, group in groups:
-        ids = _as_id_list(group)
+        try:
+            ids = _as_id_list(group, budget)
+        except DataError as exc:
+            raise DataError(str(exc), path=path, reason=exc.reason) from None
         if ids is None:
             raise DataError("a scene in the pickle is not a list of image-id strings", path=path,
                             reason="bad scene pickle: scene is not a list of strings")
@@ -296,8 +503,12 @@ def _split_files(src: Path) -> list[Path]:
     return named or files
 
 
-def _read_split_file(path: Path) -> list[str]:
-    lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+def _read_split_file(path: Path, log: SkipLog) -> list[str]:
+    try:
+        lines = path.read_text(encoding="utf-8", errors="replace").splitlines()
+    except OSError as exc:  # a folder named train.txt, a file without read permission
+        log.skip(path, f"split file unreadable: {exc.strerror}")
+        return []
     return [line.split()[0] for line in lines if line.strip()]
 
 
@@ -322,7 +533,7 @@ def _scenes_and_splits(src: Path, cameras: dict[str, CameraRecord], log: SkipLog
 
     split_scenes: list[SceneRecord] = []
     for path in _split_files(src):
-        ids = resolve(_read_split_file(path))
+        ids = resolve(_read_split_file(path, log))
         for image_id in ids:
             cameras[image_id].split = path.stem
         for n, group in enumerate(_chunks(ids, 4)):
@@ -364,12 +575,15 @@ def _size_note(raws: list[_RawImage]) -> str:
     return note + (f", and disagreed otherwise in {other}" if other else "")
 
 
-def read_pasadena(src: Path, strict: bool = False) -> DatasetRecords:
+def read_pasadena(src: Path, strict: bool = False, limits: ReadLimits | None = None
+                  ) -> DatasetRecords:
     """Read a Pasadena VOC folder into records (images referenced by absolute path).
 
-    strict: stop at the first bad item with DataError instead of skipping and counting it.
+    strict: stop at the first bad item with DataError instead of skipping and counting it;
+    limits: the pixel cap and whether paths may lead outside the dataset (ReadLimits).
     """
     src = Path(src).resolve()
+    limits = limits or ReadLimits()
     ann_dir = src / "Annotations"
     image_dir = next((d for d in (src / "Images", src / "JPEGImages") if d.is_dir()),
                      src / "Images")
@@ -377,7 +591,8 @@ def read_pasadena(src: Path, strict: bool = False) -> DatasetRecords:
     if not xml_files:
         raise DataError("no Annotations/*.xml: not a Pasadena VOC folder", path=src)
     log = SkipLog(strict)
-    raws = [r for r in (_parse_xml(p, image_dir, log) for p in xml_files) if r is not None]
+    raws = [r for r in (_parse_xml(p, image_dir, log, limits) for p in xml_files)
+            if r is not None]
     radians = yaw_is_radians(r.yaw for r in raws)
     notes = [f"yaw unit: {'radians' if radians else 'degrees'} (decided over all "
              f"{len(raws)} images: radians iff all |yaw| <= 2 pi and some are not integers)",

@@ -2,7 +2,13 @@
 
 The output is built in a hidden temporary folder beside DATA and renamed into place at the
 end, so an interrupted or failed run leaves no half-written DATA (and an existing DATA is
-only replaced, with --overwrite, once the new one is complete).
+only replaced, with --overwrite, once the new one is complete). The two renames of that
+swap run with Ctrl-C held back; should the process die between them all the same (kill -9,
+power loss), the next ``prepare`` to the same DATA puts the old copy back from its hidden
+``.DATA.old-*`` folder first.
+
+--overwrite replaces only a folder that is a prepared dataset (it holds ``index.gpkg``),
+never SRC or a folder that contains SRC or the images the new index refers to.
 """
 
 from __future__ import annotations
@@ -11,14 +17,16 @@ import os
 import shutil
 import statistics
 import tempfile
+import uuid
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
-from geograph_cli.data.imageinfo import IMAGE_SUFFIXES, reason_category
-from geograph_cli.data.index import write_index
+from geograph_cli.data.imageinfo import IMAGE_SUFFIXES, ReadLimits, reason_category
+from geograph_cli.data.index import INDEX_NAME, write_index
 from geograph_cli.data.records import NO_INSTANCE, DatasetRecords, SkippedItem
 from geograph_cli.errors import DataError, UsageError
+from geograph_cli.files import apply_umask, deferred_interrupts
 
 FORMATS = ("auto", "pasadena", "coco", "folder")
 
@@ -47,20 +55,21 @@ def detect_format(src: Path) -> str:
                     "annotations/*.json (COCO) or a folder of geotagged images", path=src)
 
 
-def read_source(src: Path, fmt: str, strict: bool = False) -> DatasetRecords:
+def read_source(src: Path, fmt: str, strict: bool = False,
+                limits: ReadLimits | None = None) -> DatasetRecords:
     """Read src with the reader of fmt ('pasadena', 'coco' or 'folder')."""
     if fmt == "pasadena":
         from geograph_cli.data.pasadena import read_pasadena
 
-        return read_pasadena(src, strict=strict)
+        return read_pasadena(src, strict=strict, limits=limits)
     if fmt == "coco":
         from geograph_cli.data.coco import read_coco
 
-        return read_coco(src, strict=strict)
+        return read_coco(src, strict=strict, limits=limits)
     if fmt == "folder":
         from geograph_cli.data.folder import read_folder
 
-        return read_folder(src, strict=strict)
+        return read_folder(src, strict=strict, limits=limits)
     raise UsageError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
 
 
@@ -116,8 +125,38 @@ def _check_paths(src: Path, out: Path, overwrite: bool) -> None:
         raise UsageError(f"--out {out} would contain or replace SRC {src}; choose another folder")
     if out.exists() and not out.is_dir():
         raise UsageError(f"--out {out} exists and is not a folder")
-    if out.is_dir() and any(out.iterdir()) and not overwrite:
-        raise UsageError(f"--out {out} exists and is not empty (use --overwrite to replace it)")
+    if out.is_dir() and any(out.iterdir()):
+        if not overwrite:
+            raise UsageError(f"--out {out} exists and is not empty (use --overwrite to replace "
+                             "it)")
+        if not (out / INDEX_NAME).is_file():
+            raise UsageError(f"--out {out} is not a prepared dataset (no {INDEX_NAME}): "
+                             "--overwrite replaces only what prepare writes; remove it "
+                             "yourself or choose another folder")
+
+
+def _check_images_outside(records: DatasetRecords, src: Path, out: Path) -> None:
+    """Refuse to replace an out that holds images the new index would refer to."""
+    if not out.is_dir():
+        return
+    for cam in records.cameras:
+        image = Path(cam.image_path)
+        image = (image if image.is_absolute() else src / image).resolve()
+        if image.is_relative_to(out):
+            raise UsageError(f"--out {out} holds {image}, an image of SRC: replacing it would "
+                             "delete the images the new index refers to")
+
+
+def _copy_name(image_id: str, suffix: str) -> Path:
+    """images/<image_id><suffix>, or a flattened name when the id is not a plain
+    relative path (absolute, '..', empty parts), so a copy never lands outside images/."""
+    parts = image_id.split("/")
+    if all(part not in ("", ".", "..") for part in parts) and "\\" not in image_id \
+            and "\x00" not in image_id and not Path(image_id).is_absolute():
+        return Path("images", *parts[:-1], f"{parts[-1]}{suffix}")
+    flat = "".join(c if c.isalnum() or c in "-_." else "_" for c in image_id).strip("._")
+    tag = uuid.uuid5(uuid.NAMESPACE_URL, image_id).hex[:8]  # keeps flattened names apart
+    return Path("images") / f"{flat[:80] or 'image'}-{tag}{suffix}"
 
 
 def _stored_path(image: Path, out: Path) -> str:
@@ -135,13 +174,23 @@ def _place_images(records: DatasetRecords, src: Path, staging: Path, out: Path,
     A reader's relative image path is taken relative to src.
     """
     cameras = []
+    images_dir = (staging / "images").resolve()
     for cam in records.cameras:
         image = Path(cam.image_path)
         image = image if image.is_absolute() else src / image
         if copy:
-            rel = Path("images") / f"{cam.image_id}{image.suffix.lower()}"
-            (staging / rel).parent.mkdir(parents=True, exist_ok=True)
-            shutil.copy2(image, staging / rel)
+            rel = _copy_name(cam.image_id, image.suffix.lower())
+            target = staging / rel
+            if not target.resolve().is_relative_to(images_dir):  # never write outside DATA
+                raise DataError(f"image id {cam.image_id!r} would be copied outside "
+                                f"{out / 'images'}", path=image)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            try:
+                shutil.copy2(image, target)
+            except OSError as exc:
+                raise DataError(f"cannot copy the image into DATA ({exc.strerror})",
+                                path=image) from exc
+            apply_umask(target, directory=False)
             cameras.append(replace(cam, image_path=rel.as_posix()))
         else:
             cameras.append(replace(cam, image_path=_stored_path(image.resolve(), out)))
@@ -159,47 +208,80 @@ def _drop_unknown_scene_members(records: DatasetRecords) -> None:
 
 
 def _swap_into_place(staging: Path, out: Path) -> None:
-    """Rename staging to out; an existing out is moved aside first and removed after."""
+    """Rename staging to out; an existing out is moved aside first and removed after.
+
+    The renames run with Ctrl-C held back (deferred_interrupts), so an interrupt never
+    leaves out missing; recover_interrupted_swap undoes a harder kill between them.
+    """
     old = None
-    if out.exists():
-        old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-        os.replace(out, old / out.name)
+    swapped = False
     try:
-        os.replace(staging, out)
-    except OSError:
-        if old is not None:
-            os.replace(old / out.name, out)
-        raise
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+        with deferred_interrupts():
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
+                os.replace(out, old / out.name)
+            try:
+                os.replace(staging, out)
+            except OSError:
+                if old is not None:
+                    os.replace(old / out.name, out)
+                raise
+            swapped = True
+    finally:  # also when a held-back Ctrl-C is raised at the end of the block
+        if swapped and old is not None:
+            shutil.rmtree(old, ignore_errors=True)
+
+
+def recover_interrupted_swap(out: Path) -> str | None:
+    """Put back an out that a killed prepare had moved aside (.OUT.old-*/OUT) and not yet
+    replaced; returns a note saying so, or None when there was nothing to recover."""
+    if out.exists() or not out.parent.is_dir():
+        return None
+    hidden = sorted((p / out.name for p in out.parent.glob(f".{out.name}.old-*")
+                     if (p / out.name / INDEX_NAME).is_file()),
+                    key=lambda p: p.stat().st_mtime)
+    if not hidden:
+        return None
+    os.replace(hidden[-1], out)
+    shutil.rmtree(hidden[-1].parent, ignore_errors=True)
+    return (f"{out} was missing after an interrupted prepare: restored the previous "
+            f"dataset from {hidden[-1].parent.name}")
 
 
 def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = False,
-                    copy: bool = False, overwrite: bool = False) -> PrepareSummary:
+                    copy: bool = False, overwrite: bool = False,
+                    limits: ReadLimits | None = None) -> PrepareSummary:
     """Read src (format fmt or auto-detected) and write the prepared folder out.
 
     strict: the first bad item raises DataError (nothing is written); copy: images are
-    copied into out/images/ instead of referenced; overwrite: replace a non-empty out.
+    copied into out/images/ instead of referenced; overwrite: replace a non-empty out
+    that is a prepared dataset; limits: the readers' pixel cap and path policy.
     """
     src, out = Path(src).resolve(), Path(out).resolve()
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
+    recovered = recover_interrupted_swap(out)
     _check_paths(src, out, overwrite)
     fmt = detect_format(src) if fmt == "auto" else fmt
     if fmt == "folder" and src in out.parents:
         # The folder reader walks src recursively: it would read DATA's own copies next time.
         raise UsageError(f"--out {out} lies inside SRC {src}; with --format folder choose a "
                          "folder outside it")
-    records = read_source(src, fmt, strict=strict)
+    records = read_source(src, fmt, strict=strict, limits=limits)
+    if recovered:
+        records.notes.insert(0, recovered)
     if not records.cameras:
         reasons = Counter(reason_category(s.reason) for s in records.skipped)
         detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common()) or "none found"
         raise DataError(f"no usable image with a pose ({detail})", path=src)
     _drop_unknown_scene_members(records)
+    if not copy:
+        _check_images_outside(records, src, out)
     classes = class_order(records)
     out.parent.mkdir(parents=True, exist_ok=True)
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
+        apply_umask(staging, directory=True)  # mkdtemp makes it 0700; DATA gets the umask
         _place_images(records, src, staging, out, copy)
         write_index(records, staging, classes,
                     extra_meta={"source_format": fmt, "source_path": str(src),

@@ -89,7 +89,7 @@ def xmp_properties(packet: bytes | str, namespace: str) -> dict[str, str]:
     """
     try:
         root = ET.fromstring(_packet_xml(packet))
-    except ET.ParseError as exc:
+    except (ET.ParseError, LookupError, ValueError, RecursionError) as exc:
         raise XmpError(f"XMP packet is not well-formed XML ({exc})") from exc
     prefix = "{" + namespace + "}"
     found: dict[str, str] = {}

@@ -8,7 +8,8 @@ import typer
 from rich.table import Table
 
 from geograph_cli.cli.console import info, stdout, warn
-from geograph_cli.cli.validate import existing_path
+from geograph_cli.cli.validate import existing_path, positive
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS, ReadLimits
 from geograph_cli.data.prepare import FORMATS, PrepareSummary, prepare_dataset
 
 MAX_WARNINGS = 20  # per-item warnings shown; the rest are only counted in the table
@@ -42,14 +43,25 @@ def prepare(
     strict: bool = typer.Option(False, "--strict",
                                 help="Stop (exit 1) at the first bad item instead of skipping it."),
     copy: bool = typer.Option(False, "--copy", help="Copy images into DATA/images/."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty DATA/."),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace a non-empty DATA/ that is a prepared dataset."),
+    max_pixels: int = typer.Option(DEFAULT_MAX_PIXELS, "--max-pixels",
+                                   help="Skip images whose header claims more pixels "
+                                        "(width x height; default 100,000,000 = 100 Mpx)."),
+    allow_absolute_paths: bool = typer.Option(
+        False, "--allow-absolute-paths",
+        help="Accept absolute image paths in annotations, and paths or symlinks that lead "
+             "outside SRC (off: every image must lie inside SRC)."),
 ) -> None:
     """Read a dataset into one prepared folder: DATA/index.gpkg (cameras, annotations, scenes)."""
     existing_path("SRC", src)
     if fmt not in FORMATS:
         raise typer.BadParameter(f"must be one of {', '.join(FORMATS)} (got {fmt!r})",
                                  param_hint="--format")
-    summary = prepare_dataset(src, out, fmt=fmt, strict=strict, copy=copy, overwrite=overwrite)
+    positive("--max-pixels", max_pixels)
+    limits = ReadLimits(max_pixels=max_pixels, allow_absolute_paths=allow_absolute_paths)
+    summary = prepare_dataset(src, out, fmt=fmt, strict=strict, copy=copy, overwrite=overwrite,
+                              limits=limits)
     for item in summary.skipped_items[:MAX_WARNINGS]:
         warn(f"skipped {item.path}: {item.reason}")
     if len(summary.skipped_items) > MAX_WARNINGS:

@@ -19,6 +19,8 @@ if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --h
 
 PRESET_NAMES = "cpu, d0 ... d7"
 STAGES = ("all", "detector")
+# What a run folder holds: --overwrite removes a non-empty --out only if it has one of them.
+RUN_MARKERS = ("config.json", "last.pt", "best.pt", "log.jsonl", "log.csv")
 
 
 def detector_config(preset: str, classes: list[str], image_size: str | None,
@@ -112,8 +114,6 @@ def train(
     if resume and not (out / LAST_NAME).is_file():
         raise UsageError(f"--resume: {out / LAST_NAME} does not exist")
     ctx = DistributedContext.from_env()
-    if not resume and ctx.is_main:
-        output_dir(out, overwrite)
     dataset = PreparedDataset.open(data)
     classes = list(dataset.classes)
     if not classes:
@@ -130,6 +130,9 @@ def train(
                       scenes_per_batch=scenes_per_batch, lr=lr, seed=seed, workers=workers,
                       max_views=max_views,
                       augment=AugmentConfig.off() if no_augment else AugmentConfig())
+    if not resume and ctx.is_main:  # only now, with the inputs checked, may --out go
+        output_dir(out, overwrite, inputs=(data, init_detector, weights), markers=RUN_MARKERS,
+                   what="run folder")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     job = TrainJob(data, dataset, out, model_cfg, cfg, device,
                    None if weights is None else str(weights), init_detector, resume)
