@@ -8,6 +8,8 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
+from geograph_cli.files import apply_umask
+
 
 def write_json(path: Path, payload: dict[str, Any]) -> None:
     """Write payload as indented JSON (NaN kept) to a temporary file beside path, then
@@ -18,6 +20,7 @@ def write_json(path: Path, payload: dict[str, Any]) -> None:
         with os.fdopen(fd, "w") as fh:
             json.dump(payload, fh, indent=2, allow_nan=True)
             fh.write("\n")
+        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)

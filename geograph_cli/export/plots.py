@@ -26,6 +26,7 @@ import cv2
 import numpy as np
 
 from geograph_cli.errors import RunError
+from geograph_cli.files import apply_umask
 from geograph_cli.geometry import LocalFrame
 
 Colour = tuple[int, int, int]  # BGR
@@ -276,6 +277,7 @@ def write_png(path: Path, image: np.ndarray) -> Path:
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
         with os.fdopen(fd, "wb") as fh:
             fh.write(data.tobytes())
+        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     except OSError as exc:
         raise RunError(f"could not write {path}: {exc.strerror or exc}") from exc

@@ -20,6 +20,7 @@ import pyogrio.errors
 import shapely
 
 from geograph_cli.errors import RunError, UsageError
+from geograph_cli.files import apply_umask
 
 CRS = "EPSG:4326"
 SUFFIXES = {".gpkg": "GPKG", ".geojson": "GeoJSON"}
@@ -81,6 +82,8 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
             except _WRITE_ERRORS as exc:
                 raise RunError(f"could not write layer {name!r} to {target}: {exc}") from exc
         for target, tmp in staged.items():
+            if tmp.is_file():
+                apply_umask(tmp, directory=False)
             os.replace(tmp, target)
         return sorted(staged)
     finally:

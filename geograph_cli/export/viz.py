@@ -15,6 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from geograph_cli.files import apply_umask
+
 GOLDEN = 0.618033988749895
 
 
@@ -63,6 +65,7 @@ def write_jpeg(path: Path, rgb: np.ndarray, quality: int = 88) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data.tobytes())
+        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

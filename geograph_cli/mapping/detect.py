@@ -21,6 +21,7 @@ import cv2
 import numpy as np
 import torch
 
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.data.images import read_image_rgb, scaled_camera, to_tensor_image
 from geograph_cli.data.records import CameraRecord
 from geograph_cli.errors import DataError
@@ -61,33 +62,15 @@ class MapImages:
         )
 
 
-def _jpeg_is_complete(data: np.ndarray, path: Path) -> bool:
-    """False for a JPEG cut short (no end-of-image marker where the decoder stops)."""
-    raw = data.tobytes()
-    if not raw.startswith(b"\xff\xd8"):
-        return True
-    if raw.rstrip(b"\x00\r\n ").endswith(b"\xff\xd9"):
-        return True
-    # Some cameras append data after the end marker; let Pillow decide (it stops there).
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            im.load()
-    except OSError:
-        return False
-    return True
-
-
-def read_model_input(path: Path, input_hw: tuple[int, int]) -> tuple[torch.Tensor, int, int]:
+def read_model_input(path: Path, input_hw: tuple[int, int],
+                     max_pixels: int | None = DEFAULT_MAX_PIXELS
+                     ) -> tuple[torch.Tensor, int, int]:
     """Decode and resize one image to (3, H, W) normalised; also its (width, height) pixels.
 
-    DataError naming the file for a missing, unreadable or truncated image.
+    DataError naming the file for a missing, unreadable, truncated or too large image
+    (the guarded decoder: the pixel cap is judged from the header before decoding).
     """
-    rgb = read_image_rgb(path)
-    if not _jpeg_is_complete(np.fromfile(str(path), dtype=np.uint8), path):
-        raise DataError("truncated image (the file ends before the picture does)",
-                        path=path, reason="unreadable image")
+    rgb = read_image_rgb(path, max_pixels, require_complete=True)
     src_h, src_w = rgb.shape[:2]
     in_h, in_w = input_hw
     resized = cv2.resize(rgb, (in_w, in_h), interpolation=cv2.INTER_AREA)
@@ -110,10 +93,12 @@ class ImageReader(torch.utils.data.Dataset):
     """Images decoded and resized on demand, so DataLoader workers do the I/O."""
 
     def __init__(self, paths: Sequence[Path], indices: Sequence[int],
-                 input_hw: tuple[int, int]) -> None:
+                 input_hw: tuple[int, int], max_pixels: int | None = DEFAULT_MAX_PIXELS
+                 ) -> None:
         self.paths = list(paths)
         self.indices = list(indices)
         self.input_hw = input_hw
+        self.max_pixels = max_pixels
 
     def __len__(self) -> int:
         return len(self.indices)
@@ -121,7 +106,8 @@ class ImageReader(torch.utils.data.Dataset):
     def __getitem__(self, k: int) -> LoadedImage:
         index = self.indices[k]
         try:
-            tensor, width, height = read_model_input(self.paths[index], self.input_hw)
+            tensor, width, height = read_model_input(self.paths[index], self.input_hw,
+                                                     self.max_pixels)
         except DataError as exc:
             return LoadedImage(index, None, 0, 0, str(exc), exc.reason)
         return LoadedImage(index, tensor, width, height)
@@ -132,10 +118,11 @@ def _keep_list(items: list[LoadedImage]) -> list[LoadedImage]:
 
 
 def image_batches(paths: Sequence[Path], indices: Sequence[int], input_hw: tuple[int, int],
-                  batch_size: int, workers: int) -> Iterator[list[LoadedImage]]:
+                  batch_size: int, workers: int, max_pixels: int | None = DEFAULT_MAX_PIXELS
+                  ) -> Iterator[list[LoadedImage]]:
     """Batches of loaded images (in order), decoded by `workers` background processes."""
     loader = torch.utils.data.DataLoader(
-        ImageReader(paths, indices, input_hw), batch_size=batch_size, shuffle=False,
+        ImageReader(paths, indices, input_hw, max_pixels), batch_size=batch_size, shuffle=False,
         num_workers=workers, collate_fn=_keep_list,
         prefetch_factor=4 if workers > 0 else None, persistent_workers=False)
     yield from loader
@@ -236,7 +223,8 @@ class DetectChunk:
 def detect_images(detector: BatchDetector, images: MapImages, indices: Sequence[int],
                   batch_size: int, workers: int, chunk_images: int,
                   on_progress: Callable[[int], None] | None = None,
-                  timer: Callable[[str, float], None] | None = None
+                  timer: Callable[[str, float], None] | None = None,
+                  max_pixels: int | None = DEFAULT_MAX_PIXELS
                   ) -> Iterator[DetectChunk]:
     """Run the detector once on each image of `indices`, yielding a chunk every
     `chunk_images` images (so the caller can store partial results as it goes)."""
@@ -248,7 +236,7 @@ def detect_images(detector: BatchDetector, images: MapImages, indices: Sequence[
     done: list[int] = []
     failed: list[tuple[int, str, str]] = []
     t_wait = time.perf_counter()
-    for batch in image_batches(images.paths, indices, in_hw, batch_size, workers):
+    for batch in image_batches(images.paths, indices, in_hw, batch_size, workers, max_pixels):
         t_got = time.perf_counter()
         if timer:
             timer("read", t_got - t_wait)

@@ -35,13 +35,15 @@ def skip_reason(message: str) -> str:
 
 def read_map_input(src: Path, split: str | None = None, limit: int | None = None,
                    radius_m: float | None = None, views: int | None = None,
-                   max_heading_diff_deg: float = 60.0) -> MapInput:
+                   max_heading_diff_deg: float = 60.0,
+                   max_pixels: int | None = None) -> MapInput:
     """Images and scenes from a folder of posed photos or a prepared DATA folder.
 
     A prepared folder (with index.gpkg) keeps its own scenes unless radius_m or views is
     given; a photo folder is always grouped by camera proximity (group_cameras, defaults
     30 m and 4 views). limit: the first N images by id. Images whose heading is unknown
-    are skipped ("no heading").
+    are skipped ("no heading"). max_pixels: the folder reader's pixel cap (None: its
+    default, 100 Mpx).
     """
     from geograph_cli.data.folder import read_folder
     from geograph_cli.data.grouping import group_cameras
@@ -60,7 +62,10 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
             in_scenes = {i for s in dataset_scenes for i in s.image_ids}
             cams = [c for c in cams if c.image_id in in_scenes]
     else:
-        records = read_folder(src.resolve())
+        from geograph_cli.data.imageinfo import ReadLimits
+
+        limits = ReadLimits() if max_pixels is None else ReadLimits(max_pixels=max_pixels)
+        records = read_folder(src.resolve(), limits=limits)
         skipped.extend(records.skipped)
         notes.extend(records.notes)
         cams = records.cameras

@@ -12,6 +12,7 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.model.geograph import GeoGraphConfig
 
 STAGES = ("read", "detect", "associate", "merge", "write")
@@ -42,6 +43,7 @@ class MapOptions:
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
     min_views images are dropped. Output: all_layers (GeoJSON: a file per layer),
     viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
+    max_pixels: images whose header claims more pixels are skipped and counted.
     """
 
     batch_size: int = 4
@@ -71,6 +73,7 @@ class MapOptions:
     viz: Path | None = None
     resume: bool = False
     overwrite: bool = False
+    max_pixels: int = DEFAULT_MAX_PIXELS
 
     def for_model(self, config: GeoGraphConfig | None = None) -> MapOptions:
         """These options with edge_thr and cluster that were left None set to the model's

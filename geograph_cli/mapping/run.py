@@ -56,6 +56,8 @@ def run_detection_stage(detect: Callable[[Sequence[int]], Any], store: PartialSt
     of the images that were read successfully.
     """
     chunks = store.load_detections()
+    for message in store.take_dropped():
+        issue(message)
     done = np.zeros(num_images, dtype=bool)
     for c in chunks:
         done[c.done] = True
@@ -124,6 +126,8 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
         t1 = time.perf_counter()
         labels, fused = merge_and_fuse(groups, group_score, table, places,
                                        options.merge_radius_m)
+    for message in store.take_dropped():
+        issue(message)
     stats.add_time("associate", t1 - t0)
     labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options)
     stats.add_time("merge", time.perf_counter() - t1)
@@ -233,7 +237,8 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
 
     stats = MapStats()
     t0 = time.perf_counter()
-    inputs = read_map_input(src, options.split, options.limit, options.radius_m, options.views)
+    inputs = read_map_input(src, options.split, options.limit, options.radius_m, options.views,
+                            max_pixels=options.max_pixels)
     for note in inputs.notes:
         progress.note(f"note: {note}")
     stats.images = len(inputs.records) + len(inputs.skipped)
@@ -253,7 +258,7 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
         return detect_images(detector, images, indices, options.batch_size, options.workers,
                              options.chunk_images, on_progress=progress.advance,
-                             timer=stats.add_time)
+                             timer=stats.add_time, max_pixels=options.max_pixels)
 
     result = run_map(
         images, inputs.scenes, loaded.classes, detect,

@@ -1,9 +1,17 @@
 """OUT.partial/: what a map run has done so far, so an interrupted run can resume.
 
-A manifest (``run_manifest``: the model file, the images, the scenes and the options that
-change the result), ``detections/NNNNN.npz`` (a chunk of images' detections and failures)
-and ``scenes/NNNNN.npz`` (a chunk of scenes' objects), each file written atomically; a
-resumed run whose manifest differs is refused (UsageError naming what changed).
+A manifest (``run_manifest``: the model file, the images with each file's size and
+modification time, the scenes and the options that change the result; and the list of
+chunks written so far), ``detections/NNNNN-XXXXXXXX.npz`` (a chunk of images' detections
+and failures) and ``scenes/NNNNN-XXXXXXXX.npz`` (a chunk of scenes' objects), each file
+written atomically and then added to the manifest's list. Only listed chunks are read, and
+a chunk name is never reused, so a missing or stray file cannot shadow another. A resumed
+run whose manifest differs is refused (UsageError naming what changed: a re-exported
+image changes its size or mtime); a listed chunk that is missing or damaged (a truncated
+.npz) is dropped and its images or scenes are done again, with a message.
+
+``OUT.partial/lock`` is held (fcntl.flock) while a run uses the store: a second run on
+the same OUT, --overwrite included, is refused instead of deleting a running run's files.
 """
 
 from __future__ import annotations
@@ -13,6 +21,8 @@ import json
 import os
 import shutil
 import tempfile
+import uuid
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -20,13 +30,21 @@ from typing import Any
 import numpy as np
 
 from geograph_cli.errors import UsageError
+from geograph_cli.files import apply_umask
 from geograph_cli.mapping.detect import DetectChunk, DetectionTable, MapImages
 from geograph_cli.mapping.options import MapOptions
 
 PARTIAL_SUFFIX = ".partial"
 
 
-PARTIAL_FORMAT = 1
+PARTIAL_FORMAT = 2  # 2: chunk lists in the manifest, image sizes and mtimes, lock file
+MANIFEST_NAME = "manifest.json"
+LOCK_NAME = "lock"
+# What reading a missing, truncated or foreign .npz chunk raises.
+_CHUNK_ERRORS = (OSError, ValueError, KeyError, EOFError, zipfile.BadZipFile)
+# Locks this process holds, by store folder: a run that died in this process (an exception
+# in a test, a notebook) left its lock held; the next run here takes it over.
+_HELD_LOCKS: dict[str, int] = {}
 
 
 def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
@@ -34,6 +52,19 @@ def _atomic_npz(path: Path, arrays: dict[str, np.ndarray]) -> None:
     try:
         with os.fdopen(fd, "wb") as fh:
             np.savez(fh, **arrays)
+        apply_umask(tmp, directory=False)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def _atomic_json(path: Path, payload: dict[str, Any]) -> None:
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", dir=path.parent)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(payload, fh, indent=1)
+        apply_umask(tmp, directory=False)
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):
@@ -46,43 +77,150 @@ def partial_dir(out: Path) -> Path:
 
 
 class PartialStore:
-    """OUT.partial/: a manifest, detection chunks and scene chunks, each written atomically."""
+    """OUT.partial/: a manifest, detection chunks and scene chunks, each written atomically.
+
+    dropped: messages about listed chunks that could not be read (their work is redone);
+    take_dropped() hands them to the caller once.
+    """
 
     def __init__(self, root: Path) -> None:
         self.root = Path(root)
         self.det_dir = self.root / "detections"
         self.scene_dir = self.root / "scenes"
+        self.manifest: dict[str, Any] = {}
+        self.dropped: list[str] = []
+        self._lock_fd: int | None = None
 
+    # --- the lock ----------------------------------------------------------------------
+    def _lock(self) -> None:
+        """Hold OUT.partial/lock for this process; UsageError if another run holds it."""
+        if self._lock_fd is not None:
+            return
+        try:
+            import fcntl
+        except ImportError:  # pragma: no cover - not POSIX: no lock
+            return
+        self.root.mkdir(parents=True, exist_ok=True)
+        path = self.root / LOCK_NAME
+        key = str(self.root.resolve())
+        held = _HELD_LOCKS.get(key)
+        if held is not None:
+            try:
+                if os.stat(path).st_ino == os.fstat(held).st_ino:
+                    self._lock_fd = held
+                    return
+            except OSError:
+                pass
+            os.close(held)
+            del _HELD_LOCKS[key]
+        while True:
+            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except OSError:
+                holder = os.read(fd, 32).decode("ascii", "replace").strip() or "unknown"
+                os.close(fd)
+                raise UsageError(f"{self.root} is in use by another map run (pid {holder}): "
+                                 "wait for it to finish or stop it first") from None
+            try:  # the file may have been removed and made anew while we waited
+                same = os.stat(path).st_ino == os.fstat(fd).st_ino
+            except FileNotFoundError:
+                same = False
+            if same:
+                break
+            os.close(fd)
+        os.ftruncate(fd, 0)
+        os.write(fd, f"{os.getpid()}\n".encode())
+        self._lock_fd = fd
+        _HELD_LOCKS[key] = fd
+
+    def _unlock(self) -> None:
+        if self._lock_fd is not None:
+            for key, fd in list(_HELD_LOCKS.items()):
+                if fd == self._lock_fd:
+                    del _HELD_LOCKS[key]
+            os.close(self._lock_fd)  # closing releases the flock
+            self._lock_fd = None
+
+    # --- the manifest ------------------------------------------------------------------
     def open(self, manifest: dict[str, Any], resume: bool) -> None:
-        """Start a store (fresh) or check that the one on disk was made by the same run."""
-        path = self.root / "manifest.json"
+        """Start a store (fresh) or check that the one on disk was made by the same run.
+
+        Takes the lock first, so a second run never deletes (fresh) or mixes into (resume)
+        the store of a run that is still going.
+        """
+        path = self.root / MANIFEST_NAME
+        if resume and not path.is_file():
+            raise UsageError(f"--resume: {self.root} holds no interrupted run")
+        self._lock()
         if resume:
-            if not path.is_file():
-                raise UsageError(f"--resume: {self.root} holds no interrupted run")
-            saved = json.loads(path.read_text())
+            try:
+                saved = json.loads(path.read_text())
+                chunks = saved.pop("chunks")
+                if not isinstance(saved, dict) or not isinstance(chunks, dict):
+                    raise ValueError("not a manifest")
+            except (OSError, ValueError, KeyError, AttributeError, TypeError):
+                raise UsageError(f"--resume: {path} is not a readable manifest (from an "
+                                 "older geograph, or damaged); use --overwrite to start "
+                                 "over") from None
             if saved != manifest:
                 changed = sorted(k for k in set(saved) | set(manifest)
                                  if saved.get(k) != manifest.get(k))
                 raise UsageError(f"--resume: {self.root} was made with other "
                                  f"{', '.join(changed)}; use --overwrite to start over")
+            self.manifest = {**saved, "chunks": {"detections": list(chunks.get("detections", [])),
+                                                 "scenes": list(chunks.get("scenes", [])),
+                                                 "next": int(chunks.get("next", 0))}}
+            self.det_dir.mkdir(exist_ok=True)
+            self.scene_dir.mkdir(exist_ok=True)
             return
-        if self.root.exists():
-            shutil.rmtree(self.root)
-        self.det_dir.mkdir(parents=True)
-        self.scene_dir.mkdir(parents=True)
-        fd, tmp = tempfile.mkstemp(prefix=".manifest.", dir=self.root)
-        with os.fdopen(fd, "w") as fh:
-            json.dump(manifest, fh, indent=1)
-        os.replace(tmp, path)
+        for entry in self.root.iterdir():  # everything but the lock we hold
+            if entry.name == LOCK_NAME:
+                continue
+            if entry.is_dir() and not entry.is_symlink():
+                shutil.rmtree(entry)
+            else:
+                entry.unlink()
+        self.det_dir.mkdir()
+        self.scene_dir.mkdir()
+        self.manifest = {**manifest, "chunks": {"detections": [], "scenes": [], "next": 0}}
+        _atomic_json(path, self.manifest)
 
-    def _next(self, folder: Path) -> Path:
-        return folder / f"{len(list(folder.glob('*.npz'))):05d}.npz"
+    def _add_chunk(self, kind: str, folder: Path, arrays: dict[str, np.ndarray]) -> None:
+        """Write a chunk under a name never used before, then list it in the manifest."""
+        chunks = self.manifest["chunks"]
+        name = f"{chunks['next']:05d}-{uuid.uuid4().hex[:8]}.npz"
+        chunks["next"] += 1
+        _atomic_npz(folder / name, arrays)
+        chunks[kind].append(name)
+        _atomic_json(self.root / MANIFEST_NAME, self.manifest)
 
+    def _listed(self, kind: str, folder: Path) -> list[Path]:
+        if not self.manifest:  # a store looked at without open(): read what is on disk
+            try:
+                saved = json.loads((self.root / MANIFEST_NAME).read_text())
+            except (OSError, ValueError):
+                saved = {}
+            if isinstance(saved, dict) and isinstance(saved.get("chunks"), dict):
+                self.manifest = saved
+        return [folder / name for name in self.manifest.get("chunks", {}).get(kind, [])]
+
+    def _drop(self, kind: str, path: Path, exc: BaseException, redo: str) -> None:
+        self.manifest["chunks"][kind].remove(path.name)
+        _atomic_json(self.root / MANIFEST_NAME, self.manifest)
+        self.dropped.append(f"{path}: damaged partial result ({type(exc).__name__}): {redo}")
+
+    def take_dropped(self) -> list[str]:
+        """The messages about dropped chunks not yet reported (then forgotten)."""
+        messages, self.dropped = self.dropped, []
+        return messages
+
+    # --- chunks ------------------------------------------------------------------------
     def save_detections(self, chunk: DetectChunk) -> None:
         def strings(values: list[str]) -> np.ndarray:
             return np.array(values, dtype=np.str_) if values else np.zeros(0, "U1")
 
-        _atomic_npz(self._next(self.det_dir), {
+        self._add_chunk("detections", self.det_dir, {
             "done": chunk.done,
             "failed_index": np.array([f[0] for f in chunk.failed], np.int64),
             "failed_reason": strings([f[1] for f in chunk.failed]),
@@ -90,12 +228,17 @@ class PartialStore:
             **chunk.table.to_arrays()})
 
     def load_detections(self) -> list[DetectChunk]:
+        """The listed detection chunks; a damaged one is dropped (its images redone)."""
         chunks = []
-        for path in sorted(self.det_dir.glob("*.npz")):
-            with np.load(path) as z:
-                failed = list(zip(z["failed_index"].tolist(), z["failed_reason"].tolist(),
-                                  z["failed_message"].tolist(), strict=True))
-                chunks.append(DetectChunk(z["done"], DetectionTable.from_arrays(z), failed))
+        for path in self._listed("detections", self.det_dir):
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    failed = list(zip(z["failed_index"].tolist(), z["failed_reason"].tolist(),
+                                      z["failed_message"].tolist(), strict=True))
+                    chunks.append(DetectChunk(np.asarray(z["done"]),
+                                              DetectionTable.from_arrays(z), failed))
+            except _CHUNK_ERRORS as exc:
+                self._drop("detections", path, exc, "its images are detected again")
         return chunks
 
     def save_scenes(self, scenes: np.ndarray, groups: list[list[np.ndarray]],
@@ -106,7 +249,7 @@ class PartialStore:
         order, detections in decoder order) a resumed run rebuilds identically.
         """
         flat = [g for per_scene in groups for g in per_scene]
-        _atomic_npz(self._next(self.scene_dir), {
+        self._add_chunk("scenes", self.scene_dir, {
             "scene": scenes,
             "objects_per_scene": np.array([len(g) for g in groups], np.int64),
             "members_per_object": np.array([len(g) for g in flat], np.int64),
@@ -117,39 +260,58 @@ class PartialStore:
     def load_scenes(self) -> tuple[list[int], list[np.ndarray], list[float]]:
         """Scene indices done, and every stored scene object's members and score."""
         done, groups, scores = [], [], []
-        for path in sorted(self.scene_dir.glob("*.npz")):
-            with np.load(path) as z:
-                done.extend(z["scene"].tolist())
-                members = np.split(z["members"], np.cumsum(z["members_per_object"])[:-1]) \
-                    if len(z["members_per_object"]) else []
-                groups.extend(members)
-                scores.extend(z["score"].tolist())
+        for path in self._listed("scenes", self.scene_dir):
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    scene = z["scene"].tolist()
+                    members = np.split(z["members"], np.cumsum(z["members_per_object"])[:-1]) \
+                        if len(z["members_per_object"]) else []
+                    score = z["score"].tolist()
+            except _CHUNK_ERRORS as exc:
+                self._drop("scenes", path, exc, "its scenes are associated again")
+                continue
+            done.extend(scene)
+            groups.extend(members)
+            scores.extend(score)
         return done, groups, scores
 
     def load_scene_groups(self) -> dict[int, list[np.ndarray]]:
         """Scene (or tile) index -> its stored objects' members, for every stored scene."""
         out: dict[int, list[np.ndarray]] = {}
-        for path in sorted(self.scene_dir.glob("*.npz")):
-            with np.load(path) as z:
-                members = np.split(z["members"], np.cumsum(z["members_per_object"])[:-1]) \
-                    if len(z["members_per_object"]) else []
-                counts = z["objects_per_scene"].tolist()
-                starts = np.cumsum([0] + counts)
-                for s, a, b in zip(z["scene"].tolist(), starts[:-1], starts[1:], strict=True):
-                    out[int(s)] = members[a:b]
+        for path in self._listed("scenes", self.scene_dir):
+            try:
+                with np.load(path, allow_pickle=False) as z:
+                    members = np.split(z["members"], np.cumsum(z["members_per_object"])[:-1]) \
+                        if len(z["members_per_object"]) else []
+                    counts = z["objects_per_scene"].tolist()
+                    starts = np.cumsum([0] + counts)
+                    chunk = {int(s): members[a:b] for s, a, b in
+                             zip(z["scene"].tolist(), starts[:-1], starts[1:], strict=True)}
+            except _CHUNK_ERRORS as exc:
+                self._drop("scenes", path, exc, "its scenes are associated again")
+                continue
+            out.update(chunk)
         return out
 
     def remove(self) -> None:
+        """Delete the store (the map is written) and release the lock."""
         shutil.rmtree(self.root, ignore_errors=True)
+        self._unlock()
 
 
 def run_manifest(model_path: Path, images: MapImages, scenes: Sequence[Sequence[int]],
                  options: MapOptions) -> dict[str, Any]:
-    """What must match for --resume: the model file, the images, the scenes and options."""
+    """What must match for --resume: the model file, the images (ids, paths, each file's
+    size and mtime), the scenes and the options."""
     stat = Path(model_path).stat()
     digest = hashlib.sha1()
     for i, p in zip(images.ids, images.paths, strict=True):
-        digest.update(f"{i}\0{p}\n".encode())
+        try:  # a re-exported image keeps its path but not its size and mtime
+            st = Path(p).stat()
+            size, mtime = st.st_size, st.st_mtime_ns
+        except OSError:
+            size = mtime = -1
+        digest.update(f"{i}\0{p}\0{size}\0{mtime}\n".encode())
     scene_digest = hashlib.sha1(json.dumps([list(s) for s in scenes]).encode())
     return {"format": PARTIAL_FORMAT, "model": str(Path(model_path).resolve()),
             "model_bytes": stat.st_size, "model_mtime_ns": stat.st_mtime_ns,

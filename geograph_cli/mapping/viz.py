@@ -13,7 +13,8 @@ Issue = Callable[[str], None]
 
 
 def write_map_viz(result: MapResult, scenes: Sequence[Sequence[int]], names: Sequence[str],
-                  out_dir: Path, issue: Issue | None = None) -> int:
+                  out_dir: Path, issue: Issue | None = None,
+                  max_pixels: int | None = None) -> int:
     """One JPEG per scene: its views with boxes coloured by map object id. Returns count."""
     from geograph_cli.data.images import read_image_rgb
     from geograph_cli.export.viz import draw_view, safe_name, scene_sheet, write_jpeg
@@ -27,7 +28,7 @@ def write_map_viz(result: MapResult, scenes: Sequence[Sequence[int]], names: Seq
             if not result.ok_image[i]:
                 continue
             try:
-                rgb = read_image_rgb(result.images.paths[i])
+                rgb = read_image_rgb(result.images.paths[i], max_pixels)
             except DataError as exc:
                 if issue:
                     issue(str(exc))

@@ -17,6 +17,7 @@ import torch
 
 from geograph_cli import __version__
 from geograph_cli.errors import RunError
+from geograph_cli.files import apply_umask
 
 CHECKPOINT_FORMAT = 1
 BEST_NAME = "best.pt"
@@ -50,6 +51,7 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
     os.close(fd)
     try:
         torch.save(ckpt.__dict__, tmp)
+        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
         os.replace(tmp, path)
     finally:
         if os.path.exists(tmp):

@@ -18,6 +18,7 @@ import cv2
 
 from geograph_cli import __version__
 from geograph_cli.errors import RunError, UsageError
+from geograph_cli.files import apply_umask
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.synth.city import City, build_city
 from geograph_cli.synth.config import PANORAMA, SynthConfig
@@ -63,6 +64,7 @@ def generate_city(config: SynthConfig, out_dir: Path | str,
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f"{out_dir.name}.tmp-", dir=out_dir.parent))
     try:
+        apply_umask(tmp, directory=True)  # mkdtemp's 0700 -> what mkdir() would give
         counts = _write_all(config, tmp, progress)
         _move_into_place(tmp, out_dir)
     except BaseException:

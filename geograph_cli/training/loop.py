@@ -9,6 +9,7 @@ resume, a step or time budget, and a clean stop on Ctrl-C.
 from __future__ import annotations
 
 import csv
+import io
 import json
 import logging
 import math
@@ -36,7 +37,12 @@ from geograph_cli.model.checkpoint import (
     save_checkpoint,
 )
 from geograph_cli.runtime import DistributedContext
-from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
+from geograph_cli.training.samples import (
+    AugmentConfig,
+    CollatedBatch,
+    SceneDataset,
+    collate_with_skips,
+)
 
 log = logging.getLogger(__name__)
 
@@ -154,12 +160,18 @@ def make_loader(dataset: SceneDataset, cfg: TrainConfig, ctx: DistributedContext
     else:
         sampler = SequentialSampler(dataset)
     return DataLoader(dataset, batch_size=cfg.scenes_per_batch, sampler=sampler,
-                      num_workers=cfg.workers, collate_fn=collate_scenes,
+                      num_workers=cfg.workers, collate_fn=collate_with_skips,
                       persistent_workers=False, prefetch_factor=2 if cfg.workers else None)
 
 
 class EpochLog:
-    """Appends one row per epoch to RUN/log.jsonl and RUN/log.csv."""
+    """One row per epoch in RUN/log.jsonl and RUN/log.csv, each file rewritten whole to a
+    temporary file and renamed (a kill or a full disk leaves the previous complete file).
+
+    Reading is tolerant: a line that does not parse (the torn last line an older,
+    appending version left after a kill -9) is dropped with a warning, not raised, so
+    training and --resume go on.
+    """
 
     def __init__(self, run_dir: Path) -> None:
         self.jsonl = run_dir / LOG_JSONL
@@ -168,21 +180,51 @@ class EpochLog:
     def rows(self) -> list[dict[str, Any]]:
         if not self.jsonl.is_file():
             return []
-        return [json.loads(line) for line in self.jsonl.read_text().splitlines() if line]
+        rows = []
+        lines = self.jsonl.read_text(encoding="utf-8", errors="replace").splitlines()
+        for n, line in enumerate(lines, 1):
+            if not line.strip():
+                continue
+            try:
+                row = json.loads(line)
+            except ValueError:
+                row = None
+            if not isinstance(row, dict):
+                log.warning("%s: line %d is not a JSON row (a torn write?): dropped",
+                            self.jsonl, n)
+                continue
+            rows.append(row)
+        return rows
 
     def append(self, row: dict[str, Any]) -> None:
-        with self.jsonl.open("a") as f:
-            f.write(json.dumps(row) + "\n")
-        rows = self.rows()
+        """Add a row; RunError naming the file if it cannot be written (e.g. disk full)."""
+        rows = [*self.rows(), row]
         keys: list[str] = []
         for r in rows:
             keys += [k for k in r if k not in keys]
-        tmp = self.csv.with_suffix(".csv.tmp")
-        with tmp.open("w", newline="") as f:
-            writer = csv.DictWriter(f, fieldnames=keys)
+        try:
+            _atomic_text(self.jsonl, "".join(json.dumps(r) + "\n" for r in rows))
+            buffer = io.StringIO()
+            writer = csv.DictWriter(buffer, fieldnames=keys)
             writer.writeheader()
             writer.writerows(rows)
-        os.replace(tmp, self.csv)
+            _atomic_text(self.csv, buffer.getvalue())
+        except OSError as exc:
+            raise RunError(f"{self.jsonl}: cannot write the training log ({exc.strerror}); "
+                           "the epoch's checkpoint is saved, --resume continues") from exc
+
+
+def _atomic_text(path: Path, text: str) -> None:
+    """Write text to a temporary file beside path, then rename it over path."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        with open(tmp, "w", encoding="utf-8", newline="") as f:
+            f.write(text)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        tmp.unlink(missing_ok=True)
 
 
 @dataclass
@@ -197,6 +239,7 @@ class TrainResult:
     interrupted: bool = False
     seconds: float = 0.0
     rank_fingerprints: list[float] = field(default_factory=list)
+    skipped_images: dict[str, int] = field(default_factory=dict)  # reason -> distinct images
 
 
 ProgressFactory = Callable[[int, str], Any]
@@ -232,6 +275,28 @@ class Trainer:
         self.step = 0
         self.best: dict[str, float] = {}
         self.log = EpochLog(run_dir)
+        self.skipped: dict[str, str] = {}  # image id -> reason, each reported once
+
+    def _batches(self, loader: DataLoader) -> Iterator[SceneBatch]:
+        """The loader's batches; views whose image could not be read (deleted after
+        prepare, unreadable, over the pixel cap) are left out, warned about once each
+        and counted by reason."""
+        collated: CollatedBatch
+        for collated in loader:
+            for view in collated.skipped:
+                if view.image_id not in self.skipped:
+                    self.skipped[view.image_id] = view.reason
+                    if self.ctx.is_main:
+                        log.warning("skipped %s", view.message)
+            if collated.batch is not None:
+                yield collated.batch
+
+    def skipped_counts(self) -> dict[str, int]:
+        """Distinct images skipped so far, by reason."""
+        counts: dict[str, int] = {}
+        for reason in self.skipped.values():
+            counts[reason] = counts.get(reason, 0) + 1
+        return dict(sorted(counts.items()))
 
     # --- checkpoints -------------------------------------------------------------------
     def checkpoint(self, metrics: dict[str, float]) -> Checkpoint:
@@ -285,7 +350,7 @@ class Trainer:
         sums: dict[str, float] = {}
         count = 0
         bar = self.progress(len(loader), f"epoch {self.epoch + 1}") if self.progress else None
-        for batch in loader:
+        for batch in self._batches(loader):
             if not self._budget_left(started):
                 break
             losses = self.loss_module(batch.to(self.device))
@@ -313,7 +378,8 @@ class Trainer:
         self.model.eval()
         loader = make_loader(self.val_set, self.cfg, DistributedContext(), shuffle=False, epoch=0)
         with torch.no_grad():
-            return {f"val_{k}": v for k, v in self.task.validate(iter(loader), self.device).items()}
+            metrics = self.task.validate(self._batches(loader), self.device)
+        return {f"val_{k}": v for k, v in metrics.items()}
 
     def fit(self) -> TrainResult:
         """Train until the epochs, steps or time run out, or Ctrl-C; returns how it ended."""
@@ -328,7 +394,8 @@ class Trainer:
                 self.epoch += 1
                 row.update(self._validate())
                 row.update(epoch=self.epoch, step=self.step,
-                           seconds=round(time.monotonic() - epoch_started, 2))
+                           seconds=round(time.monotonic() - epoch_started, 2),
+                           skipped_images=len(self.skipped))
                 metrics = {k: v for k, v in row.items() if isinstance(v, float)}
                 score = row.get(key)
                 is_best = score is not None and not math.isnan(score) and (
@@ -337,9 +404,10 @@ class Trainer:
                     is_best = True  # no validation data: the latest is the best we know
                 if is_best:
                     self.best = dict(metrics)
+                # The checkpoint first: a log that cannot be written must not cost the epoch.
+                self._save(metrics, is_best)
                 if self.ctx.is_main:
                     self.log.append(row)
-                self._save(metrics, is_best)
         except KeyboardInterrupt:
             interrupted = True
             self._save(metrics, is_best=not (self.run_dir / BEST_NAME).exists())
@@ -348,4 +416,5 @@ class Trainer:
         if len(set(fingerprints)) > 1:
             raise RunError(f"distributed ranks ended with different weights: {fingerprints}")
         return TrainResult(self.epoch, self.step, metrics, self.best, self.run_dir,
-                           interrupted, time.monotonic() - started, fingerprints)
+                           interrupted, time.monotonic() - started, fingerprints,
+                           self.skipped_counts())

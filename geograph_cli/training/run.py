@@ -5,7 +5,10 @@ or GeoGraph end to end, optionally from a detector-stage run), or rebuilds a run
 task to resume it (only the budgets may change), makes the train (augmented) and val scene
 datasets, writes OUT/config.json on the main rank and fits. It seeds every generator and
 joins the torchrun process group (left again on return). DataError without train scenes;
-RunError for a checkpoint that does not fit.
+RunError for a checkpoint that does not fit (resuming a run on a dataset of other class
+names included). An image that cannot be read when its scene loads (deleted after
+prepare, unreadable, over ``max_pixels``) is left out and counted in the result's
+``skipped_images``.
 """
 
 from __future__ import annotations
@@ -16,7 +19,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
-from geograph_cli.errors import DataError
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
+from geograph_cli.errors import DataError, RunError
 from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint, resolve_checkpoint
 from geograph_cli.model.geograph import GeoGraphConfig
 from geograph_cli.runtime import (
@@ -49,11 +53,17 @@ class TrainJob:
     weights: str | None = None  # backbone weights file (None: the packaged ones)
     init_detector: Path | None = None  # a detector-stage run to start stage 'all' from
     resume: bool = False  # continue OUT/last.pt with its own configs
+    max_pixels: int | None = DEFAULT_MAX_PIXELS  # larger images are skipped and counted
 
 
 def scene_datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int],
-                   warn: Say) -> tuple[SceneDataset, SceneDataset]:
-    """Train (augmented) and validation scene datasets; DataError without train scenes."""
+                   warn: Say, max_pixels: int | None = DEFAULT_MAX_PIXELS
+                   ) -> tuple[SceneDataset, SceneDataset]:
+    """Train (augmented) and validation scene datasets; DataError without train scenes.
+
+    An image that cannot be read (deleted after prepare, unreadable, over max_pixels) is
+    left out of its scene and counted by the Trainer, not fatal.
+    """
     train_scenes = dataset.scenes_in(cfg.train_split)
     if not train_scenes:
         raise DataError(f"no scenes in split '{cfg.train_split}' "
@@ -65,7 +75,8 @@ def scene_datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[i
 
     def make(scenes: list, augment: AugmentConfig) -> SceneDataset:
         return SceneDataset(scenes, dataset.cameras, dataset.annotations, dataset.image_path,
-                            dataset.classes, input_hw, augment, cfg.seed, cfg.max_views)
+                            dataset.classes, input_hw, augment, cfg.seed, cfg.max_views,
+                            max_pixels=max_pixels, skip_unreadable=True)
 
     return make(train_scenes, cfg.augment), make(val_scenes, AugmentConfig.off())
 
@@ -84,6 +95,12 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
         if job.resume:
             # The run's own configs rebuild its model; only the budgets may change.
             ckpt = load_checkpoint(job.out / LAST_NAME)
+            if ckpt.classes and list(ckpt.classes) != classes:
+                # Labels are class indices: other names (or another order) would silently
+                # train the checkpoint's class k on the dataset's class k.
+                raise RunError(f"--resume: {job.out / LAST_NAME} was trained on classes "
+                               f"{', '.join(ckpt.classes)}; --data {job.data} has "
+                               f"{', '.join(classes)} (resume with the run's own data)")
             saved = TrainConfig.from_dict(ckpt.train_config)
             cfg = replace(saved, epochs=cfg.epochs, max_steps=cfg.max_steps,
                           time_budget_s=cfg.time_budget_s, workers=cfg.workers)
@@ -98,7 +115,8 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                 source = resolve_checkpoint(job.init_detector)
                 task.init_detector(load_checkpoint(source), str(source))
                 note(f"detector initialised from {source}")
-        train_set, val_set = scene_datasets(job.dataset, cfg, det_cfg.image_size, warn)
+        train_set, val_set = scene_datasets(job.dataset, cfg, det_cfg.image_size, warn,
+                                            job.max_pixels)
         trainer = Trainer(task, cfg, train_set, val_set, job.out, dev, ctx,
                           progress=progress if ctx.is_main else None,
                           extra={"classes": classes})

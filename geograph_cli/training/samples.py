@@ -3,6 +3,11 @@
 Augmentation keeps the geometry honest: a panorama may be rolled horizontally, which
 changes its heading by the same angle; colours may be jittered; nothing is flipped
 (a mirror image would reverse the heading convention).
+
+With ``skip_unreadable`` a view whose image is missing (deleted after prepare),
+unreadable or over the pixel cap is left out of its scene and reported on the scene's
+``SceneViews.skipped``; ``collate_with_skips`` passes those on with the batch so the
+training loop can count them (a batch whose scenes all lost every view is None).
 """
 
 from __future__ import annotations
@@ -10,13 +15,16 @@ from __future__ import annotations
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import NamedTuple
 
 import cv2
 import numpy as np
 import torch
 
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.data.images import read_image_rgb, scaled_camera, to_tensor_image
 from geograph_cli.data.records import NO_INSTANCE, AnnotationRecord, CameraRecord, SceneRecord
+from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.model.batch import SceneBatch
 
@@ -98,12 +106,14 @@ def jitter_colours(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generat
 
 def load_view(camera: CameraRecord, annotations: Sequence[AnnotationRecord], image_path: Path,
               input_hw: tuple[int, int], class_index: dict[str, int], augment: AugmentConfig,
-              rng: np.random.Generator) -> ViewSample:
+              rng: np.random.Generator, max_pixels: int | None = DEFAULT_MAX_PIXELS
+              ) -> ViewSample:
     """Decode, resize to input_hw = (H, W) and augment one view with its boxes.
 
-    Annotations of classes not in class_index are dropped.
+    Annotations of classes not in class_index are dropped. DataError (naming the file)
+    for an image that is missing, unreadable or over max_pixels.
     """
-    rgb = read_image_rgb(image_path)
+    rgb = read_image_rgb(image_path, max_pixels)
     src_h, src_w = rgb.shape[:2]
     in_h, in_w = input_hw
     image = cv2.resize(rgb, (in_w, in_h), interpolation=cv2.INTER_AREA).astype(np.float32) / 255.0
@@ -130,12 +140,48 @@ def load_view(camera: CameraRecord, annotations: Sequence[AnnotationRecord], ima
     )
 
 
+@dataclass
+class SkippedView:
+    """A view left out of its scene: the image, why (a DataError reason) and the message."""
+
+    image_id: str
+    reason: str
+    message: str
+
+
+class SceneViews(list):
+    """The views of one scene that loaded (a list of ViewSample), and those that did not."""
+
+    def __init__(self, views: Sequence[ViewSample] = (),
+                 skipped: Sequence[SkippedView] = ()) -> None:
+        super().__init__(views)
+        self.skipped: list[SkippedView] = list(skipped)
+
+
+class CollatedBatch(NamedTuple):
+    """collate_with_skips' result: the batch (None when no view loaded) and the skips."""
+
+    batch: SceneBatch | None
+    skipped: list[SkippedView]
+
+
+def collate_with_skips(scenes: Sequence[Sequence[ViewSample]]) -> CollatedBatch:
+    """collate_scenes over the scenes that kept a view, with every skipped view reported."""
+    skipped = [s for scene in scenes for s in getattr(scene, "skipped", [])]
+    kept = [scene for scene in scenes if len(scene)]
+    return CollatedBatch(collate_scenes(kept) if kept else None, skipped)
+
+
 def collate_scenes(scenes: Sequence[Sequence[ViewSample]]) -> SceneBatch:
     """Stack scenes of views into one SceneBatch, each scene in its own local frame.
 
     Instance ids are renumbered so that they are unique across the batch (the same raw
-    id in two scenes stays two objects); NO_INSTANCE stays -1.
+    id in two scenes stays two objects); NO_INSTANCE stays -1. Scenes without a view are
+    left out; DataError when none has one.
     """
+    scenes = [scene for scene in scenes if len(scene)]
+    if not scenes:
+        raise DataError("no readable image in these scenes", reason="unreadable image")
     images, view_scene, boxes, labels, inst, diff, obj_local = [], [], [], [], [], [], []
     cam_local, headings, latlon, heights, cameras, origins, ids = [], [], [], [], [], [], []
     renumber: dict[tuple[int, int], int] = {}
@@ -187,8 +233,11 @@ class SceneDataset(torch.utils.data.Dataset):
                  annotations: dict[str, list[AnnotationRecord]],
                  image_path: Callable[[str], Path], classes: Sequence[str],
                  input_hw: tuple[int, int], augment: AugmentConfig, seed: int = 0,
-                 max_views: int | None = None) -> None:
+                 max_views: int | None = None, max_pixels: int | None = DEFAULT_MAX_PIXELS,
+                 skip_unreadable: bool = False) -> None:
         self.scenes = [s for s in scenes if s.image_ids]
+        self.max_pixels = max_pixels
+        self.skip_unreadable = skip_unreadable
         self.cameras = cameras
         self.annotations = annotations
         self.image_path = image_path
@@ -206,14 +255,22 @@ class SceneDataset(torch.utils.data.Dataset):
         """Change the augmentation draw for a new epoch."""
         self.epoch = epoch
 
-    def __getitem__(self, index: int) -> list[ViewSample]:
+    def __getitem__(self, index: int) -> SceneViews:
+        """The scene's views; with skip_unreadable a bad image is left out (and reported
+        on the result's .skipped) instead of raising its DataError."""
         rng = np.random.default_rng([self.seed, self.epoch, index])
         ids = self.scenes[index].image_ids
         if self.max_views is not None:
             ids = ids[: self.max_views]
-        return [
-            load_view(self.cameras[i], self.annotations.get(i, []), self.image_path(i),
-                      self.input_hw, self.class_index, self.augment, rng)
-            for i in ids
-        ]
+        views = SceneViews()
+        for i in ids:
+            try:
+                views.append(load_view(self.cameras[i], self.annotations.get(i, []),
+                                       self.image_path(i), self.input_hw, self.class_index,
+                                       self.augment, rng, self.max_pixels))
+            except DataError as exc:
+                if not self.skip_unreadable:
+                    raise
+                views.skipped.append(SkippedView(i, exc.reason, str(exc)))
+        return views
 

@@ -128,6 +128,11 @@ class GeoGraphTask(_Task):
         if ckpt.model_kind != DETECTOR_KIND:
             raise RunError(f"{source}: --init-detector needs a detector-stage run, "
                            f"this one is {ckpt.model_kind!r}")
+        if ckpt.classes and list(ckpt.classes) != list(self.classes):
+            # The same count is not enough: label k must mean the same class in both.
+            raise RunError(f"{source}: its detector was trained on classes "
+                           f"{', '.join(ckpt.classes)}; this dataset has "
+                           f"{', '.join(self.classes) or 'none'} (names and order must match)")
         if DetectorConfig.from_dict(ckpt.model_config) != self.config.detector:
             raise RunError(f"{source}: its detector config differs from this run's "
                            "(preset, image size or classes)")

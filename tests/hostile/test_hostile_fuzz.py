@@ -31,10 +31,14 @@ from geograph_cli.data.coco import read_coco
 from geograph_cli.data.exif import read_image_metadata, read_image_pose_notes
 from geograph_cli.data.folder import read_folder, read_sidecar
 from geograph_cli.data.pasadena import read_pasadena, read_scene_pickle
-from geograph_cli.engine.bearings import read_bearings_csv, read_points_csv
 from geograph_cli.errors import GeoGraphError
 from geograph_cli.synth.config import SynthConfig
 from geograph_cli.synth.generate import generate_city
+
+try:  # the CSV readers are moving from bearings/triangulate.py to bearings/readers.py
+    from geograph_cli.bearings.readers import read_bearings_csv, read_points_csv
+except ImportError:
+    from geograph_cli.bearings.triangulate import read_bearings_csv, read_points_csv
 
 SEED = 14
 N = int(os.environ.get("GEOGRAPH_FUZZ_N", "400"))

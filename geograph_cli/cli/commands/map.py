@@ -148,6 +148,10 @@ def map_command(
                                                  "coloured by object."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing OUT."),
+    max_pixels: int = typer.Option(100_000_000, "--max-pixels",
+                                   help="Skip (and count) images over this many pixels, "
+                                        "judged from the header before decoding (default "
+                                        "100,000,000 = 100 Mpx)."),
 ) -> None:
     """Detect, associate and localise objects in every scene, then merge them into one map."""
     _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius,
@@ -155,6 +159,8 @@ def map_command(
     _validate_association(association, window_radius, edge_aggregate, tile_size, tile_margin,
                           min_views, max_nodes)
     existing_path("SRC", src)
+    if max_pixels <= 0:
+        raise UsageError(f"--max-pixels must be positive (got {max_pixels})")
     _check_targets(out, all_layers, overwrite, resume)
 
     from geograph_cli.mapping import options as map_options
@@ -168,7 +174,8 @@ def map_command(
         radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
-        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes)
+        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
+        max_pixels=max_pixels)
     warnings = _Warnings()
 
     class Shown(MapProgress):

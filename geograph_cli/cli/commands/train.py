@@ -12,6 +12,7 @@ import typer
 
 from geograph_cli.cli.console import info, stdout, warn
 from geograph_cli.cli.validate import existing_path, output_dir, parse_size, positive
+from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.errors import DataError, UsageError
 
 if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
@@ -85,7 +86,12 @@ def train(
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out with its own settings "
                                      "(--epochs, --max-steps, --minutes, --workers may change)."),
-    overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty --out."),
+    overwrite: bool = typer.Option(False, "--overwrite",
+                                   help="Replace a non-empty --out that is a run folder."),
+    max_pixels: int = typer.Option(DEFAULT_MAX_PIXELS, "--max-pixels",
+                                   help="Skip (and count) images over this many pixels, "
+                                        "judged from the header before decoding (default "
+                                        "100,000,000 = 100 Mpx)."),
 ) -> None:
     """Train on a prepared dataset's train split, validating on val after every epoch."""
     from geograph_cli.cli.progress import loss_bar
@@ -101,7 +107,7 @@ def train(
     if stage not in STAGES:
         raise UsageError(f"--stage must be one of {', '.join(STAGES)} (got {stage!r})")
     for name, value in (("--epochs", epochs), ("--scenes-per-batch", scenes_per_batch),
-                        ("--lr", lr), ("--gnn-hidden", gnn_hidden)):
+                        ("--lr", lr), ("--gnn-hidden", gnn_hidden), ("--max-pixels", max_pixels)):
         positive(name, value)
     if workers < 0:
         raise UsageError(f"--workers must not be negative (got {workers})")
@@ -135,7 +141,8 @@ def train(
                    what="run folder")
     logging.basicConfig(level=logging.INFO, format="%(message)s")
     job = TrainJob(data, dataset, out, model_cfg, cfg, device,
-                   None if weights is None else str(weights), init_detector, resume)
+                   None if weights is None else str(weights), init_detector, resume,
+                   max_pixels=max_pixels)
     result = train_run(job, ctx, progress=loss_bar, note=info, warn=warn)
     if ctx.is_main:
         stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
@@ -143,7 +150,11 @@ def train(
                                       "last": result.metrics, "best": result.best,
                                       "world_size": ctx.world_size,
                                       "rank_fingerprints": result.rank_fingerprints,
+                                      "skipped_images": result.skipped_images,
                                       "run": str(out)}))
+        if result.skipped_images:
+            counts = ", ".join(f"{n} {r}" for r, n in result.skipped_images.items())
+            warn(f"skipped images (left out of their scenes): {counts}")
     if result.interrupted:
         warn(f"interrupted: saved {out / LAST_NAME}; continue with --resume")
         raise typer.Exit(130)
