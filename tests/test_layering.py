@@ -19,7 +19,7 @@ PKG = "geograph_cli"
 
 # Floors, lowest first (README, "Code map"). "" is the package root (its __version__).
 FLOORS: dict[str, int] = {
-    "": 0, "errors": 0, "geometry": 0, "clustering": 0,
+    "": 0, "errors": 0, "files": 0, "geometry": 0, "clustering": 0,
     "data": 1, "model": 1, "metrics": 1, "export": 1, "synth": 1, "runtime": 1,
     "training": 2, "mapping": 2, "evaluation": 2, "bearings": 2,
     "demo": 3,
@@ -29,7 +29,7 @@ FLOORS: dict[str, int] = {
 # Same-floor imports that are allowed, package -> packages it may import.
 ALLOWED_SIBLINGS: dict[str, set[str]] = {
     # everyone may read the version and raise the shared errors
-    "geometry": {"", "errors"}, "clustering": {"", "errors"},
+    "geometry": {"", "errors"}, "clustering": {"", "errors"}, "files": set(),
     "data": set(), "model": set(), "metrics": set(), "export": set(), "runtime": set(),
     "synth": {"data"},  # the synthetic city writes the dataset records' sentinel values
     # training validates with the scene evaluator; evaluation runs the scene dataset and

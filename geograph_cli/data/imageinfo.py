@@ -207,8 +207,9 @@ def decode_image_rgb(path: Path, max_pixels: int | None = DEFAULT_MAX_PIXELS,
     try:
         image_size(path, max_pixels)
     except DataError as exc:
-        if exc.reason != "not an image":  # too large or unreadable; others: OpenCV decides
+        if exc.reason == "image too large":
             raise
+        # No header we know (or an unreadable one): OpenCV decides, under its own limit.
     try:
         data = np.fromfile(str(path), dtype=np.uint8)
     except OSError as exc:

@@ -149,14 +149,20 @@ def _find_image(image_dir: Path, filename: str | None, xml_stem: str,
                 limits: ReadLimits) -> Path | None:
     """The image of one XML file: <filename>, else <stem>[_z2].jpg/.jpeg/.png; None if absent.
 
-    DataError 'path outside dataset' when <filename> leads outside image_dir.
+    DataError 'path outside dataset' when <filename> (or the file found) leads outside
+    image_dir.
     """
-    candidates = []
-    if filename and image_dir.is_dir():
-        candidates.append(resolve_inside(image_dir, filename, limits))
+    if not image_dir.is_dir():
+        return None
+    if filename:
+        named = resolve_inside(image_dir, filename, limits)
+        if named.is_file():
+            return named
     stems = [xml_stem, f"{zoom_key(xml_stem)}_z2", zoom_key(xml_stem)]
-    candidates += [image_dir / f"{s}{ext}" for s in stems for ext in (".jpg", ".jpeg", ".png")]
-    return next((c for c in candidates if c.is_file()), None)
+    for candidate in (image_dir / f"{s}{ext}" for s in stems for ext in (".jpg", ".jpeg", ".png")):
+        if candidate.is_file():  # a symlink in the image folder may lead out too
+            return resolve_inside(image_dir, candidate.name, limits)
+    return None
 
 
 def _parse_objects(root: ET.Element, xml_path: Path, log: SkipLog) -> list[_RawObject]:

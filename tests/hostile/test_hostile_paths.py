@@ -93,3 +93,13 @@ def test_folder_symlink_leaving_src_is_skipped(tmp_path, cli) -> None:
     res = cli("prepare", src, "--out", tmp_path / "all", "--format", "folder",
               "--allow-absolute-paths")
     assert res.code == 0 and sorted(PreparedDataset.open(tmp_path / "all").cameras) == ["a", "b"]
+
+
+def test_voc_image_symlink_leading_out_is_skipped(tmp_path, cli) -> None:
+    src = make_voc(tmp_path / "src", [VocImage("p0"), VocImage("p1", write_image=False)])
+    write_jpeg(tmp_path / "elsewhere.jpg", 128, 64)
+    os.symlink(tmp_path / "elsewhere.jpg", src / "Images" / "p1.jpg")
+    res = cli("prepare", src, "--out", tmp_path / "data")
+    assert res.code == 0, res.stderr
+    assert "skipped: path outside dataset" in res.stdout and "p1.xml" in res.stderr
+    assert list(PreparedDataset.open(tmp_path / "data").cameras) == ["p0"]
