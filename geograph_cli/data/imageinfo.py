@@ -250,7 +250,7 @@ def resolve_inside(base: Path, name: str, limits: ReadLimits | None = None) -> P
                         reason="bad path")
     relative = Path(name)
     if relative.is_absolute() and not limits.allow_absolute_paths:
-        raise DataError(f"path outside dataset: {name!r} is an absolute path (paths must "
+        raise DataError(f"path outside dataset: {name[:120]!r} is an absolute path (paths must "
                         "stay inside the dataset; --allow-absolute-paths accepts them)",
                         path=base, reason="path outside dataset")
     root = Path(base).resolve()
@@ -260,7 +260,7 @@ def resolve_inside(base: Path, name: str, limits: ReadLimits | None = None) -> P
         raise DataError(f"bad path: {name[:80]!r} does not resolve ({exc})", path=base,
                         reason="bad path") from None
     if not limits.allow_absolute_paths and not resolved.is_relative_to(root):
-        raise DataError(f"path outside dataset: {name!r} resolves to {resolved}, outside "
+        raise DataError(f"path outside dataset: {name[:120]!r} resolves to {resolved}, outside "
                         f"{root} (--allow-absolute-paths accepts it)", path=base,
                         reason="path outside dataset")
     return resolved
