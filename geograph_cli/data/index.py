@@ -221,18 +221,25 @@ class PreparedDataset:
         missing = {"cameras", "annotations", "scenes", "meta"} - layers
         if missing:
             raise DataError(f"index lacks layer(s) {', '.join(sorted(missing))}", path=path)
-        meta_frame = _read_layer(path, "meta")
-        meta = {str(k): str(v) for k, v in zip(meta_frame["key"], meta_frame["value"], strict=True)}
-        version = meta.get("format_version")
-        if version != str(FORMAT_VERSION):
-            raise DataError(f"index format version {version} is not the supported version "
-                            f"{FORMAT_VERSION} (prepare the dataset again)", path=path)
-        cameras = _cameras_from(_read_layer(path, "cameras"))
-        annotations: dict[str, list[AnnotationRecord]] = {i: [] for i in cameras}
-        for ann in _annotations_from(_read_layer(path, "annotations")):
-            annotations.setdefault(ann.image_id, []).append(ann)
-        scenes = _scenes_from(_read_layer(path, "scenes"))
-        classes = [str(c) for c in json.loads(meta.get("classes", "[]"))]
+        try:  # the one boundary for a damaged or hand-edited index
+            meta_frame = _read_layer(path, "meta")
+            meta = {str(k): str(v)
+                    for k, v in zip(meta_frame["key"], meta_frame["value"], strict=True)}
+            version = meta.get("format_version")
+            if version != str(FORMAT_VERSION):
+                raise DataError(f"index format version {version} is not the supported "
+                                f"version {FORMAT_VERSION} (prepare the dataset again)",
+                                path=path)
+            cameras = _cameras_from(_read_layer(path, "cameras"))
+            annotations: dict[str, list[AnnotationRecord]] = {i: [] for i in cameras}
+            for ann in _annotations_from(_read_layer(path, "annotations")):
+                annotations.setdefault(ann.image_id, []).append(ann)
+            scenes = _scenes_from(_read_layer(path, "scenes"))
+            classes = [str(c) for c in json.loads(meta.get("classes", "[]"))]
+        except (ValueError, TypeError, KeyError, AttributeError, OverflowError,
+                RecursionError) as exc:  # a column missing, JSON text that does not parse
+            raise DataError(f"damaged index ({type(exc).__name__}: {str(exc)[:200]}); "
+                            "prepare the dataset again", path=path) from None
         return cls(root=root, cameras=cameras, annotations=annotations, scenes=scenes,
                    classes=classes, meta=meta)
 

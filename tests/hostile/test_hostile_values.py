@@ -58,3 +58,17 @@ def test_pasadena_longitude_above_180_is_wrapped(tmp_path, cli) -> None:
     res = cli("prepare", src, "--out", tmp_path / "data2")
     assert res.code == 0 and "skipped: image without pose" in res.stdout
     assert json.loads(json.dumps(list(PreparedDataset.open(tmp_path / "data2").cameras))) == ["p0"]
+
+
+def test_damaged_index_is_one_line(tmp_path, cli) -> None:
+    import pyogrio
+
+    src = make_voc(tmp_path / "src", [VocImage("p0"), VocImage("p1")])
+    assert cli("prepare", src, "--out", tmp_path / "data").code == 0
+    index = tmp_path / "data" / "index.gpkg"
+    cameras = pyogrio.read_dataframe(index, layer="cameras")
+    cameras.loc[0, "camera"] = "{not json"
+    pyogrio.write_dataframe(cameras, index, layer="cameras", driver="GPKG")
+    res = cli("group", tmp_path / "data")
+    assert res.code == 1
+    assert_one_line(res.stderr, "index.gpkg", "damaged index")
