@@ -18,7 +18,7 @@ import cv2
 
 from geograph_cli import __version__
 from geograph_cli.errors import RunError, UsageError
-from geograph_cli.files import apply_umask
+from geograph_cli.files import apply_umask, deferred_interrupts
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.synth.city import City, build_city
 from geograph_cli.synth.config import PANORAMA, SynthConfig
@@ -85,15 +85,24 @@ def _check_output(out_dir: Path, overwrite: bool) -> None:
 def _move_into_place(tmp: Path, out_dir: Path) -> None:
     """Replace out_dir by tmp; the old folder is removed only once the new one is in place."""
     old: Path | None = None
+    swapped = False
     try:
-        if out_dir.exists():
-            old = Path(tempfile.mkdtemp(prefix=f"{out_dir.name}.old-", dir=out_dir.parent))
-            os.replace(out_dir, old / out_dir.name)
-        os.replace(tmp, out_dir)
+        with deferred_interrupts():  # Ctrl-C between the renames would leave out_dir missing
+            if out_dir.exists():
+                old = Path(tempfile.mkdtemp(prefix=f"{out_dir.name}.old-", dir=out_dir.parent))
+                os.replace(out_dir, old / out_dir.name)
+            try:
+                os.replace(tmp, out_dir)
+            except OSError:
+                if old is not None:  # put the previous city back
+                    os.replace(old / out_dir.name, out_dir)
+                raise
+            swapped = True
     except OSError as exc:
         raise RunError(f"cannot move the generated city into {out_dir}: {exc}") from exc
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    finally:
+        if swapped and old is not None:
+            shutil.rmtree(old, ignore_errors=True)
 
 
 def _box_records(anns: list[ViewAnnotation], frame: LocalFrame) -> list[BoxRecord]:
