@@ -185,3 +185,23 @@ def test_refinement_moves_noisy_cameras_and_places_trees_closer(noisy_street, tm
     before, after = _object_errors(plain, run), _object_errors(refined, run)
     assert len(after) >= len(before) - 2
     assert np.mean(after) < np.mean(before)
+
+
+def test_nested_duplicates_drop_a_box_inside_a_stronger_box_of_its_class_and_image() -> None:
+    from geograph_cli.mapping.detect import nested_duplicates
+
+    boxes = np.array([[0, 0, 100, 200],    # a tree
+                      [30, 120, 60, 200],  # its trunk, inside it, weaker: dropped
+                      [150, 0, 250, 200],  # another tree
+                      [30, 120, 60, 200],  # the trunk box again, other class: kept
+                      [30, 120, 60, 200],  # and in another image: kept
+                      [80, 0, 180, 200]],  # overlaps both trees by 20 %: kept
+                     dtype=np.float32)
+    table = DetectionTable(np.array([0, 0, 0, 0, 1, 0]), boxes, boxes.copy(),
+                           np.array([0.9, 0.5, 0.8, 0.4, 0.4, 0.3], np.float32),
+                           np.array([0, 0, 0, 1, 0, 0]), np.zeros((6, 4), np.float16))
+    assert nested_duplicates(table, 0.7).tolist() == [True, False, True, True, True, True]
+    assert nested_duplicates(table, 1.0).all()
+    # A stronger box inside a weaker one removes the weaker (the kept box is the stronger).
+    table.score[:] = [0.5, 0.9, 0.8, 0.4, 0.4, 0.3]
+    assert nested_duplicates(table, 0.7).tolist() == [False, True, True, True, True, True]

@@ -290,3 +290,37 @@ def cached_scene_batch(images: MapImages, view_image: np.ndarray, view_scene: np
     )
 
 
+
+
+def nested_duplicates(table: DetectionTable, min_overlap: float) -> np.ndarray:
+    """(N,) bool mask of the detections to keep: a box is dropped when a higher-scoring box
+    of the same class in the same image covers at least min_overlap of the smaller one's
+    area (intersection over the smaller area). min_overlap >= 1: keep all.
+
+    The detector's NMS compares boxes by IoU, which lets a trunk box inside its tree's box
+    survive; one object seen twice in one image then splits in two under cannot-link.
+    """
+    n = len(table)
+    keep = np.ones(n, dtype=bool)
+    if n < 2 or min_overlap >= 1.0:
+        return keep
+    order = np.lexsort((-table.score, table.label, table.image))
+    image, label = table.image[order], table.label[order]
+    bounds = np.flatnonzero(np.diff(image * (int(label.max()) + 1) + label)) + 1
+    for group in np.split(order, bounds):
+        if len(group) < 2:
+            continue
+        b = table.boxes_image[group].astype(np.float64)
+        area = np.maximum(b[:, 2] - b[:, 0], 0) * np.maximum(b[:, 3] - b[:, 1], 0)
+        w = np.clip(np.minimum(b[:, None, 2], b[None, :, 2])
+                    - np.maximum(b[:, None, 0], b[None, :, 0]), 0, None)
+        h = np.clip(np.minimum(b[:, None, 3], b[None, :, 3])
+                    - np.maximum(b[:, None, 1], b[None, :, 1]), 0, None)
+        cover = w * h / np.maximum(np.minimum(area[:, None], area[None, :]), 1e-9)
+        alive = np.ones(len(group), dtype=bool)
+        for k in range(len(group)):  # score order: a kept box suppresses the later ones
+            if alive[k]:
+                later = np.arange(len(group)) > k
+                alive &= ~(later & (cover[k] >= min_overlap))
+        keep[group[~alive]] = False
+    return keep

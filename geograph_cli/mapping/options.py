@@ -24,7 +24,7 @@ OBJECT_SCORES = ("evidence", "detections")
 RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
                    "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
-                   "gps_sigma_m", "heading_sigma_deg", "edges")
+                   "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap")
 
 
 @dataclass(frozen=True)
@@ -49,7 +49,8 @@ class MapOptions:
     association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
     heading_sigma_deg. edges: where pair scores come from: 'gnn' (the model), 'geometry'
     (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
-    'max'. Output: all_layers (GeoJSON: a file per layer),
+    'max'. nested_overlap: a box covered this much (intersection over its area) by a
+    higher-scoring box of its class in its image is dropped before association (1: none). Output: all_layers (GeoJSON: a file per layer),
     viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
     max_pixels: images whose header claims more pixels are skipped and counted.
     """
@@ -74,6 +75,7 @@ class MapOptions:
     object_score: str = "evidence"
     refine: bool = True
     edges: str = "gnn"
+    nested_overlap: float = 0.7
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None
@@ -116,6 +118,7 @@ class MapStats:
     objects: int = 0
     mean_views: float = float("nan")
     refine_outliers: int = 0
+    nested_duplicates: int = 0
     refine_moved_beyond_4sigma: int = 0
     camera_shift_m: float = float("nan")
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))

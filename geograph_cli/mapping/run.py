@@ -36,7 +36,7 @@ from geograph_cli.mapping.associate import (
     run_association_stage,
     run_window_association,
 )
-from geograph_cli.mapping.detect import DetectionTable, MapImages
+from geograph_cli.mapping.detect import DetectionTable, MapImages, nested_duplicates
 from geograph_cli.mapping.evidence import drop_objects, score_by_evidence
 from geograph_cli.mapping.global_association import labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
@@ -106,6 +106,9 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     frame = map_frame(images)
     table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
     stats.mapped_images = int(ok.sum())
+    keep = nested_duplicates(table, options.nested_overlap)
+    stats.nested_duplicates = int((~keep).sum())
+    table = table.take(keep)
     stats.detections = len(table)
     if len(table) == 0 and stats.mapped_images:
         issue("no detections in any image (try a lower --score-thr)")

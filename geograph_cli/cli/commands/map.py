@@ -145,6 +145,10 @@ def map_command(
                                   help="Drop objects seen in fewer images (1 keeps all)."),
     max_nodes: int = typer.Option(256, "--max-nodes",
                                   help="Most detections in one window or scene."),
+    nested_overlap: float = typer.Option(
+        0.7, "--nested-overlap",
+        help="Drop a box this much inside a stronger box of its class and image "
+             "(intersection over its area; 1 keeps all)."),
     edges: str = typer.Option(
         "gnn", "--edges",
         help="Pair scores from gnn (the model), geometry (per-view positions alone), or "
@@ -180,6 +184,8 @@ def map_command(
 
     if edges not in EDGE_SOURCES:
         raise UsageError(f"--edges must be one of {', '.join(EDGE_SOURCES)} (got {edges!r})")
+    if not 0.0 < nested_overlap <= 1.0:
+        raise UsageError(f"--nested-overlap must lie in (0, 1] (got {nested_overlap})")
     positive("--gps-sigma", gps_sigma)
     positive("--heading-sigma", heading_sigma)
     existing_path("SRC", src)
@@ -199,7 +205,7 @@ def map_command(
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
-        object_score=object_score, refine=refine, edges=edges, gps_sigma_m=gps_sigma,
+        object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap, gps_sigma_m=gps_sigma,
         heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
     warnings = _Warnings()
 
