@@ -50,8 +50,9 @@ class MapOptions:
     heading_sigma_deg. edges: where pair scores come from: 'gnn' (the model), 'geometry'
     (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
     'max'. nested_overlap: a box covered this much (intersection over its area) by a
-    higher-scoring box of its class in its image is dropped before association (1: none). Output: all_layers (GeoJSON: a file per layer),
-    viz (a folder of scene pictures), resume (continue OUT.partial/), overwrite.
+    higher-scoring box of its class in its image is dropped before association (1: none).
+    Output: all_layers (GeoJSON: a file per layer), viz (a folder of scene pictures),
+    resume (continue OUT.partial/), overwrite.
     max_pixels: images whose header claims more pixels are skipped and counted.
     """
 

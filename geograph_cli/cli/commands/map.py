@@ -205,8 +205,8 @@ def map_command(
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
-        object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap, gps_sigma_m=gps_sigma,
-        heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
+        object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
+        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
     warnings = _Warnings()
 
     class Shown(MapProgress):
