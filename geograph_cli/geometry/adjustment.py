@@ -85,7 +85,6 @@ class RefineSettings:
     ftol: float = 1e-6
     warm_start: bool = True
     warm_start_ftol: float = 1e-4
-    curvature_floor: float = 0.1
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
@@ -191,18 +190,6 @@ def _factor(s: sp.csc_matrix):
     """
     return splu(s, permc_spec="MMD_AT_PLUS_A", diag_pivot_thresh=0.0,
                 options={"SymmetricMode": True})
-
-
-def _rho2(kind: str, z: np.ndarray, n_robust: int) -> np.ndarray:
-    """Second derivative rho''(z) of the loss on the first n_robust residuals, 0 after."""
-    out = np.zeros_like(z)
-    zr = z[:n_robust]
-    if kind == "huber":
-        big = zr > 1.0
-        out[:n_robust][big] = -0.5 * zr[big] ** -1.5
-    elif kind == "cauchy":
-        out[:n_robust] = -1.0 / (1.0 + zr) ** 2
-    return out
 
 
 class _Block:
@@ -389,16 +376,9 @@ class _Block:
         r = self.residuals(x)
         cost, lam, nfev = cost_of(r), 1e-4, 1
         for _ in range(settings.max_iterations):
-            z = (r / f_scale) ** 2
-            rho1 = loss(z)[1]
-            jac = self.jacobian(x)
-            g = jac.T @ (rho1 * r)
-            # Curvature of the robust cost along each residual: rho' + 2 z rho'' (zero for
-            # Huber beyond 1 sigma), floored at curvature_floor * rho' so that the step's
-            # matrix stays well conditioned; curvature_floor = 1 is plain IRLS.
-            hw = np.maximum(rho1 + 2.0 * z * _rho2(settings.loss, z, self.n_robust),
-                            settings.curvature_floor * rho1)
-            jw = sp.diags(np.sqrt(hw)) @ jac
+            w = np.sqrt(loss((r / f_scale) ** 2)[1])
+            jw = sp.diags(w) @ self.jacobian(x)
+            g = jw.T @ (w * r)
             improved = False
             while lam < 1e8:
                 sch = self.schur(jw, damping=lam)
