@@ -541,9 +541,10 @@ def _solve_all(gps: np.ndarray, cam: np.ndarray, obj: np.ndarray, bearing: np.nd
     order = np.argsort(labels[c_u[in_block]], kind="stable")
     idx_all = np.flatnonzero(use)[in_block][order]
     lab_sorted = labels[cam[idx_all]]
-    starts = np.flatnonzero(np.r_[True, lab_sorted[1:] != lab_sorted[:-1]]) if len(
-        idx_all) else np.zeros(0, int)
+    starts = np.flatnonzero(np.r_[True, lab_sorted[1:] != lab_sorted[:-1]])
     ends = np.r_[starts[1:], len(idx_all)]
+    if not len(idx_all):
+        starts = ends = np.zeros(0, dtype=int)
     for s0, s1 in zip(starts, ends, strict=True):
         idx = idx_all[s0:s1]
         cams, cam_local = np.unique(cam[idx], return_inverse=True)
