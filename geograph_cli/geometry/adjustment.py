@@ -66,7 +66,8 @@ class RefineSettings:
     and btol of the LSMR trust-region solves; ftol: relative cost tolerance (least_squares
     and Gauss-Newton); warm_start: damped Gauss-Newton passes with direct sparse solves
     before least_squares finishes (see _Block.solve), stopping when a step gains less than
-    warm_start_ftol of the cost.
+    warm_start_ftol of the cost; max_object_step_m: the longest step an object may take in
+    one Gauss-Newton iteration.
     """
 
     sigma_gps_m: float = 2.0
@@ -85,6 +86,7 @@ class RefineSettings:
     ftol: float = 1e-6
     warm_start: bool = True
     warm_start_ftol: float = 1e-4
+    max_object_step_m: float = 5.0
 
     def __post_init__(self) -> None:
         if self.loss not in LOSSES:
@@ -384,7 +386,12 @@ class _Block:
                 sch = self.schur(jw, damping=lam)
                 y = sch["y"]
                 dc = _factor(sch["s"]).solve(-(g[:nc] - y.T @ g[nc:]))
-                do = -(sch["ainv"] @ g[nc:]) - y @ dc
+                do = (-(sch["ainv"] @ g[nc:]) - y @ dc).reshape(-1, 2)
+                # An object whose rays disagree can be flung far along them (the bearing
+                # cost is flat at infinity under a robust loss): cap each object's step.
+                step = np.hypot(do[:, 0], do[:, 1])
+                cap = settings.max_object_step_m
+                do = (do * np.minimum(1.0, cap / np.maximum(step, 1e-12))[:, None]).ravel()
                 x_new = x + np.concatenate([dc, do])
                 r_new = self.residuals(x_new)
                 c_new = cost_of(r_new)
