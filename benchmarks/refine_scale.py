@@ -12,7 +12,10 @@ before/after (mean, p90).
 
 Run: python benchmarks/refine_scale.py [--cameras 10000] [--gps-noise 2] [--heading-noise 2]
      [--bearing-noise 1] [--outliers 0] [--ranges] [--no-second-solve]
-Target: under 60 s on a 2-core machine for 10,000 cameras / ~50,000 objects.
+Target: under 60 s on a 2-core machine for 10,000 cameras / ~50,000 objects. The wall time
+depends on what else runs on the machine; the CPU time of the process is printed beside it.
+OPENBLAS_NUM_THREADS defaults to 1 here: on a loaded 2-core machine OpenBLAS threads
+spinning in the level-1 calls of LSMR made a 1,000-camera run 6x slower.
 """
 
 from __future__ import annotations
@@ -112,9 +115,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{args.heading_noise} deg, bearing {args.bearing_noise} deg"
           f"{', range priors' if args.ranges else ''}", file=sys.stderr)
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     res = refine_cameras(gps, cam_i, obj_i, bear, sigma, init, rng_m, settings)
-    dt = time.perf_counter() - t0
+    dt, cpu = time.perf_counter() - t0, time.process_time() - c0
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 
     cam_before = np.linalg.norm(gps - cams, axis=1)
@@ -125,9 +128,10 @@ def main(argv: list[str] | None = None) -> int:
     # Common translation: fixed by the priors only (the mean GPS error stays in).
     common = np.mean(res.camera_positions - cams, axis=0)
     flagged = res.outlier
-    print(f"refine: {dt:.1f} s, peak RSS {rss:.0f} MB, {res.n_blocks} block(s), "
-          f"{res.n_evaluations} evaluations, {int(res.camera_constrained.sum())} cameras "
-          f"constrained, {res.n_moved_beyond_4sigma} moved > 4 sigma")
+    print(f"refine: {dt:.1f} s wall ({cpu:.1f} s CPU), peak RSS {rss:.0f} MB, "
+          f"{res.n_blocks} block(s), {res.n_evaluations} evaluations, "
+          f"{int(res.camera_constrained.sum())} cameras constrained, "
+          f"{res.n_moved_beyond_4sigma} moved > 4 sigma")
     print(f"camera position error (m): before {stats(cam_before)}; after {stats(cam_after)}")
     print(f"heading error (deg):       before {stats(np.abs(head))}; after {stats(h_after)}")
     print(f"object error (m):          before {stats(obj_before)}; after {stats(obj_after)}")

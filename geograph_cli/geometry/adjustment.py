@@ -13,10 +13,19 @@ clockwise); per object its (east, north). Residuals, each divided by its sigma:
 
 The robust loss (Huber or Cauchy, scale 1 on the normalised residuals) applies to the
 bearing and range residuals only; the priors stay quadratic, so a camera's GPS prior is not
-softened once it moves past one sigma. ``scipy.optimize.least_squares`` (method 'trf')
-solves each connected block of cameras (cameras linked through objects that two or more
-cameras see) with an analytic sparse Jacobian, so the cost grows with the number of
-observations.
+softened once it moves past one sigma. Each connected block of cameras (cameras linked
+through objects that two or more cameras see) is solved on its own with an analytic
+sparse Jacobian: damped Gauss-Newton (IRLS weights) with the objects eliminated (Schur
+complement) and a sparse LU of the reduced camera matrix brings it near the minimum, and
+``scipy.optimize.least_squares`` (method 'trf', LSMR, the robust loss) finishes, in
+variables whitened by the same factorisation. The cost grows with the number of
+observations (and the fill of the reduced camera matrix), not with its square.
+
+Object uncertainty: the object's 2x2 block of inv(J^T J) of its block (at the solution,
+outliers left out, no robust weights): exact for blocks of up to
+``dense_covariance_max_cameras`` cameras, a sampled estimate of the camera term for larger
+ones (UNC_* codes say which). Objects seen by one camera get their own 2x2 information with
+the camera fixed plus that camera's prior spread (conservative).
 
 What bearings can and cannot tell: they fix the cameras and objects up to a similarity
 (a common translation, rotation and scale; rotation because every heading is free, scale
@@ -532,7 +541,11 @@ def _solve_all(gps: np.ndarray, cam: np.ndarray, obj: np.ndarray, bearing: np.nd
                sigma: np.ndarray, rng: np.ndarray, use: np.ndarray, cam0: np.ndarray,
                obj0: np.ndarray, settings: RefineSettings, covariance: bool,
                generator: np.random.Generator, anneal: bool = True) -> dict:
-    """Solve every block with the observations in `use`, from cam0 (C, 3) and obj0 (K, 2)."""
+    """Solve every block with the observations in `use`, from cam0 (C, 3) and obj0 (K, 2).
+
+    Objects in no block keep their obj0 position (inf uncertainty); cameras in no block
+    get zero offsets.
+    """
     n_cam, n_obj = len(gps), len(obj0)
     c_u, o_u = cam[use], obj[use]
     pairs = np.unique(np.stack([o_u, c_u], 1), axis=0) if len(c_u) else np.zeros((0, 2), int)
