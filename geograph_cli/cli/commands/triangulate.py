@@ -8,6 +8,7 @@ import numpy as np
 import typer
 from rich.table import Table
 
+from geograph_cli.bearings.refine import BearingRefineParams
 from geograph_cli.bearings.run import LAYERS, triangulate_run
 from geograph_cli.bearings.triangulate import NO_OBJECT, BearingParams
 from geograph_cli.cli.console import info, stdout
@@ -49,6 +50,15 @@ def triangulate(
     single_view: bool = typer.Option(
         False, "--single-view/--no-single-view",
         help="Also place each unused ray that has a depth as a one-view object."),
+    refine: bool = typer.Option(
+        False, "--refine/--no-refine",
+        help="After triangulating, adjust camera positions and bearing offsets jointly with "
+             "the objects (cameras = the camera column, or one per distinct position)."),
+    gps_sigma: float = typer.Option(
+        2.0, "--gps-sigma", help="With --refine: 1-sigma camera position error per axis (m)."),
+    heading_sigma: float = typer.Option(
+        2.0, "--heading-sigma",
+        help="With --refine: 1-sigma error of a camera's bearings as a whole (degrees)."),
     truth: Path | None = typer.Option(
         None, "--truth", help="CSV of true objects (lat and lon columns, any order): print "
                               "precision/recall/F1 at 2, 4 and 8 m."),
@@ -62,6 +72,8 @@ def triangulate(
     positive("--max-range", max_range)
     positive("--bearing-sigma", bearing_sigma)
     positive("--depth-scale", depth_scale)
+    positive("--gps-sigma", gps_sigma)
+    positive("--heading-sigma", heading_sigma)
     if min_views < 2:
         raise UsageError(f"--min-views must be at least 2 (got {min_views})")
     for target in layer_paths(out, list(LAYERS), all_layers).values():
@@ -74,16 +86,27 @@ def triangulate(
                            min_views=min_views, depth_scale=depth_scale,
                            single_view=single_view)
 
-    run = triangulate_run(bearings, out, params, truth, all_layers, overwrite)
+    refine_params = (BearingRefineParams(gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma)
+                     if refine else None)
+    run = triangulate_run(bearings, out, params, truth, all_layers, overwrite, refine_params)
     table, result, written = run.table, run.mapped.result, run.written
     views = np.bincount(result.n_views, minlength=2)
     info(f"{len(result)} object(s) from {len(table.lat)} observation(s) at "
          f"{len(np.unique(table.camera))} camera(s); "
          f"{int(np.sum(result.assignment != NO_OBJECT))} observation(s) used; "
          f"by views: {', '.join(f'{v}: {c}' for v, c in enumerate(views) if c)}")
-    info(f"wrote {', '.join(str(p) for p in written)}")
     payload: dict = {"bearings": str(bearings), "n_observations": len(table.lat),
                      "n_objects": len(result), "params": vars(params)}
+    if run.refined is not None:
+        s = run.refined.summary()
+        info(f"refined {s['n_cameras_refined']} of {s['n_cameras']} camera(s) (the others "
+             f"share no object with another camera and stay put): mean shift "
+             f"{s['mean_shift_m']:.2f} m, max {s['max_shift_m']:.2f} m, mean bearing offset "
+             f"{s['mean_abs_heading_shift_deg']:.2f} deg, {s['n_moved_beyond_4sigma']} moved "
+             f"beyond 4 x --gps-sigma; {s['n_outlier_observations']} outlier observation(s) "
+             f"left their object, {s['n_objects_dropped']} object(s) dropped")
+        payload["refine"] = {**vars(refine_params), **s}
+    info(f"wrote {', '.join(str(p) for p in written)}")
     if run.metrics is not None:
         stdout.print(metrics_table(run.metrics))
         payload["truth"] = str(truth)
