@@ -18,12 +18,18 @@ import tempfile
 from pathlib import Path
 
 VARIANTS: dict[str, list[str]] = {
-    "per-scene + radius merge": ["--association", "scenes", "--min-views", "1",
-                                 "--object-score", "detections", "--no-refine"],
-    "windows": ["--min-views", "1", "--object-score", "detections", "--no-refine"],
-    "windows + evidence": ["--min-views", "1", "--no-refine"],
-    "windows + evidence + min-views 2": ["--no-refine"],
-    "... + refine (default)": [],
+    "per-scene + radius merge (before)": ["--association", "scenes", "--min-views", "1",
+                                          "--object-score", "detections", "--no-refine",
+                                          "--nested-overlap", "1", "--edges", "gnn"],
+    "per-scene + nested-box filter": ["--association", "scenes", "--min-views", "1",
+                                      "--object-score", "detections", "--no-refine",
+                                      "--edges", "gnn"],
+    "windows": ["--min-views", "1", "--object-score", "detections", "--no-refine",
+                "--edges", "gnn"],
+    "windows + evidence": ["--min-views", "1", "--no-refine", "--edges", "gnn"],
+    "windows + evidence + min-views 2": ["--no-refine", "--edges", "gnn"],
+    "... + refine": ["--edges", "gnn"],
+    "... + GNN/geometry mean edges (default)": [],
 }
 
 

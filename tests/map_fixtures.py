@@ -116,8 +116,10 @@ class TruthRun:
     def run(self, store_dir: Path, resume: bool = False, scene_batch: int = 4,
             merge_radius_m: float = 1.5, **options: object) -> MapResult:
         """run_map with MapOptions(scene_batch, merge_radius_m, **options); the truth boxes
-        are kept as they are (nested_overlap 1: occluded trees' boxes may be nested)."""
+        are kept as they are (nested_overlap 1: occluded trees' boxes may be nested) and
+        the oracle alone scores pairs (edges 'gnn')."""
         options.setdefault("nested_overlap", 1.0)
+        options.setdefault("edges", "gnn")
         store = PartialStore(store_dir)
         store.open({"test": 1}, resume)
         return run_map(self.images, self.scenes, ["tree"], self.detect, self.scorer_for,

@@ -75,7 +75,7 @@ class MapOptions:
     min_views: int = 2
     object_score: str = "evidence"
     refine: bool = True
-    edges: str = "gnn"
+    edges: str = "mean"
     nested_overlap: float = 0.7
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0

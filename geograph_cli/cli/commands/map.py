@@ -150,9 +150,9 @@ def map_command(
         help="Drop a box this much inside a stronger box of its class and image "
              "(intersection over its area; 1 keeps all)."),
     edges: str = typer.Option(
-        "gnn", "--edges",
+        "mean", "--edges",
         help="Pair scores from gnn (the model), geometry (per-view positions alone), or "
-             "their mean or max."),
+             "their mean (default) or max."),
     refine: bool = typer.Option(
         True, "--refine/--no-refine",
         help="Adjust camera positions and headings jointly with the objects they see."),
