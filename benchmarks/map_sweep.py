@@ -1,0 +1,89 @@
+"""Detect once, then map the same detections with many option sets: one table row each.
+
+``geograph map`` runs the detector every time; sweeping association, scoring and
+refinement settings on one model and split only needs the detections once. This script
+caches them (a pickle beside --cache), runs the map stages (mapping.run.run_map) per
+variant and scores each map against the split's truth (evaluation.map, the
+``geograph eval --haversine`` figures). Not a test; run:
+
+    python benchmarks/map_sweep.py --data DATA --model RUN/last.pt --split val \\
+        --variants '{"default": {}, "gnn only": {"edges": "gnn"}, "no refine": {"refine": false}}'
+
+A variant is a JSON object of MapOptions fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import pickle
+import tempfile
+import time
+from pathlib import Path
+
+import torch
+
+from geograph_cli.data.index import PreparedDataset
+from geograph_cli.evaluation.map import PredictedObjects, evaluate_map, truth_objects
+from geograph_cli.mapping.associate import ModelEdgeScorer
+from geograph_cli.mapping.detect import BatchDetector, MapImages, detect_images
+from geograph_cli.mapping.input import read_map_input
+from geograph_cli.mapping.layers import map_layers
+from geograph_cli.mapping.localize import localise_detections
+from geograph_cli.mapping.options import MapOptions
+from geograph_cli.mapping.run import run_map
+from geograph_cli.mapping.store import PartialStore
+from geograph_cli.model.loading import load_model
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--data", type=Path, required=True)
+    ap.add_argument("--model", type=Path, required=True)
+    ap.add_argument("--split", default="val")
+    ap.add_argument("--variants", required=True, help="JSON: name -> MapOptions fields")
+    ap.add_argument("--cache", type=Path, help="detections pickle (made if missing)")
+    ap.add_argument("--score-thr", type=float, default=0.3)
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    loaded = load_model(args.model, torch.device("cpu"))
+    net, cfg = loaded.model, loaded.config
+    inputs = read_map_input(args.data, args.split, None, None, None)
+    images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
+    if args.cache is not None and args.cache.exists():
+        chunks = pickle.loads(args.cache.read_bytes())
+    else:
+        detector = BatchDetector(net, args.score_thr, 0.5, None)
+        chunks = list(detect_images(detector, images, list(range(len(images))), 4, 0, 10**9))
+        if args.cache is not None:
+            args.cache.write_bytes(pickle.dumps(chunks))
+    truth = truth_objects(PreparedDataset.open(args.data), args.split)
+    print("| variant | objects | per true | duplicates | P/R/F1 @2 m | @4 m | @8 m | AP@4 m "
+          "| MAE / median m |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for name, fields in json.loads(args.variants).items():
+        t0 = time.perf_counter()
+        with tempfile.TemporaryDirectory() as tmp:
+            store = PartialStore(Path(tmp) / "partial")
+            store.open({"sweep": name}, False)
+            result = run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
+                             lambda table, frame: ModelEdgeScorer(net, images, table, frame),
+                             lambda table, frame: localise_detections(net, images, table,
+                                                                      frame),
+                             store, MapOptions(**fields).for_model(cfg),
+                             cfg.detector.fpn_channels)
+        objects = map_layers(result)["objects"]
+        pred = PredictedObjects(objects.geometry.y.to_numpy(), objects.geometry.x.to_numpy(),
+                                objects["score"].to_numpy(), args.model)
+        m = evaluate_map(pred, truth).metrics
+        by = {t.max_dist_m: t for t in m.thresholds}
+        prf = " | ".join(f"{by[d].precision:.2f}/{by[d].recall:.2f}/{by[d].f1:.2f}"
+                         for d in (2.0, 4.0, 8.0))
+        print(f"| {name} | {m.n_pred} | {m.objects_per_true:.2f} | {m.duplicates} | {prf} "
+              f"| {by[4.0].average_precision:.2f} | {m.error.mean_m:.2f} / "
+              f"{m.error.median_m:.2f} |  ({time.perf_counter() - t0:.0f} s)", flush=True)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,128 @@
+"""Refinement's own floor on a map: exact detections, exact association, noisy poses.
+
+A synthetic city from ``geograph synth`` with GPS and compass noise; every annotated box
+is a detection (no detector), the annotations' instance ids are the association (no GNN),
+each box is placed on flat ground from its camera's noisy pose. The script then runs the
+map's fusion, and the refinement stage (mapping.refine) on top, and prints the error of
+the objects (mean, median, p90 against the true positions), of the cameras (position
+before / after against truth/cameras.csv) and of the headings, for each noise level.
+
+Run: python benchmarks/refine_map.py [--cameras 96] [--noise 2,2 5,5] [--seed 21]
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def synth(root: Path, cameras: int, gps: float, heading: float, seed: int) -> Path:
+    """A prepared synthetic city (no distractors, one split) under root/data."""
+    for args in (["synth", str(root / "world"), "--cameras", str(cameras), "--width", "1024",
+                  "--height", "512", "--seed", str(seed), "--gps-noise", str(gps),
+                  "--heading-noise", str(heading), "--distractors", "0", "--val-fraction",
+                  "0", "--test-fraction", "0"],
+                 ["prepare", str(root / "world"), "--out", str(root / "data")]):
+        subprocess.run([sys.executable, "-m", "geograph_cli", *args], check=True,
+                       stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    return root / "data"
+
+
+def run(data: Path) -> dict[str, float]:
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.geometry import LocalFrame, camera_from_dict
+    from geograph_cli.geometry.projection import box_ground_point, pixel_to_local
+    from geograph_cli.mapping.detect import DetectionTable, MapImages
+    from geograph_cli.mapping.localize import DetectionPlaces
+    from geograph_cli.mapping.merge import fuse_objects
+    from geograph_cli.mapping.refine import RefineOptions, refine_map
+
+    ds = PreparedDataset.open(data)
+    cams = sorted(ds.cameras.values(), key=lambda c: c.image_id)
+    images = MapImages.from_records(cams, [ds.image_path(c.image_id) for c in cams],
+                                    (cams[0].height, cams[0].width))
+    frame = LocalFrame.around(images.lat, images.lon)
+    rows = [(k, a) for k, c in enumerate(cams) for a in ds.annotations[c.image_id]
+            if a.instance_id >= 0 and np.isfinite(a.obj_lat)]
+    boxes = np.array([a.box for _, a in rows], np.float32)
+    image = np.array([k for k, _ in rows])
+    ids, labels = np.unique([a.instance_id for _, a in rows], return_inverse=True)
+    table = DetectionTable(image, boxes, boxes.copy(), np.ones(len(rows), np.float32),
+                           np.zeros(len(rows), np.int64), np.zeros((len(rows), 1), np.float16))
+    ce, cn = frame.to_local(images.lat, images.lon)
+    pos, bearing = np.zeros((len(rows), 2)), np.zeros(len(rows))
+    x, y = box_ground_point(boxes)
+    for n, (k, _) in enumerate(rows):
+        e, no, az, _ = pixel_to_local(camera_from_dict(cams[k].camera), cams[k].heading_deg,
+                                      x[n], y[n], cams[k].height_m)
+        pos[n] = (ce[k] + e, cn[k] + no) if np.isfinite(e) else (ce[k], cn[k])
+        bearing[n] = az
+    places = DetectionPlaces(pos, np.stack([ce[image], cn[image]], 1), bearing)
+    truth = {a.instance_id: frame.to_local(a.obj_lat, a.obj_lon) for _, a in rows}
+    true_pos = np.array([truth[i] for i in ids])
+    fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
+                         table.label, table.image)
+    before = np.hypot(fused.east - true_pos[:, 0], fused.north - true_pos[:, 1])
+    t0 = time.perf_counter()
+    refined = refine_map(labels, np.stack([fused.east, fused.north], 1), table, places, images,
+                         RefineOptions())
+    seconds = time.perf_counter() - t0
+    after = np.linalg.norm(refined.obj_pos - true_pos, axis=1)
+    with (data.parent / "world" / "truth" / "cameras.csv").open() as fh:
+        true_cam = {r["image_id"]: r for r in csv.DictReader(fh)}
+    te, tn = frame.to_local(np.array([float(true_cam[c.image_id]["lat"]) for c in cams]),
+                            np.array([float(true_cam[c.image_id]["lon"]) for c in cams]))
+    th = np.array([float(true_cam[c.image_id]["heading_deg"]) for c in cams])
+    seen = np.unique(image)
+    cam_before = np.hypot(ce - te, cn - tn)[seen]
+    cam_after = np.hypot(ce + refined.camera_shift_m[:, 0] - te,
+                         cn + refined.camera_shift_m[:, 1] - tn)[seen]
+    head_before = np.abs((images.heading_deg - th + 180) % 360 - 180)[seen]
+    head_after = np.abs((images.heading_deg + refined.heading_shift_deg - th + 180) % 360
+                        - 180)[seen]
+    multi = np.bincount(labels, minlength=len(ids))
+    views = np.array([len(np.unique(image[labels == k])) for k in range(len(ids))])
+    two = (views >= 2) & (multi > 0)
+    return {"objects": len(ids), "seen_twice": int(two.sum()),
+            "obj_before": before[two], "obj_after": after[two],
+            "cam_before": cam_before, "cam_after": cam_after,
+            "head_before": head_before, "head_after": head_after, "seconds": seconds}
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cameras", type=int, default=96)
+    ap.add_argument("--noise", nargs="+", default=["2,2", "5,5"],
+                    help="GPS sigma (m), heading sigma (deg) pairs")
+    ap.add_argument("--seed", type=int, default=21)
+    args = ap.parse_args()
+    print("| GPS / heading σ | objects (≥2 views) | object error before → after: mean / "
+          "median / p90 (m) | camera error before → after: mean / p90 (m) | heading error "
+          "before → after: mean / p90 (°) | refine s |")
+    print("|---|---|---|---|---|---|")
+
+    def f(a: np.ndarray) -> str:
+        return f"{a.mean():.2f} / {np.median(a):.2f} / {np.quantile(a, 0.9):.2f}"
+
+    def g(a: np.ndarray) -> str:
+        return f"{a.mean():.2f} / {np.quantile(a, 0.9):.2f}"
+
+    for pair in args.noise:
+        gps, heading = (float(v) for v in pair.split(","))
+        with tempfile.TemporaryDirectory() as tmp:
+            r = run(synth(Path(tmp), args.cameras, gps, heading, args.seed))
+        print(f"| {gps:g} m / {heading:g}° | {r['objects']} ({r['seen_twice']}) | "
+              f"{f(r['obj_before'])} → {f(r['obj_after'])} | {g(r['cam_before'])} → "
+              f"{g(r['cam_after'])} | {g(r['head_before'])} → {g(r['head_after'])} | "
+              f"{r['seconds']:.1f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
