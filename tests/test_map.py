@@ -205,3 +205,23 @@ def test_nested_duplicates_drop_a_box_inside_a_stronger_box_of_its_class_and_ima
     # A stronger box inside a weaker one removes the weaker (the kept box is the stronger).
     table.score[:] = [0.5, 0.9, 0.8, 0.4, 0.4, 0.3]
     assert nested_duplicates(table, 0.7).tolist() == [False, True, True, True, True, True]
+
+
+@pytest.mark.parametrize("association", ["windows", "scenes"])
+def test_windows_and_scenes_are_capped_at_max_nodes(street, tmp_path, association) -> None:
+    run = TruthRun(street, views=4)
+    sizes: list[int] = []
+    oracle = run.scorer_for
+
+    def recording(table, frame):  # noqa: ANN001, ANN202
+        score = oracle(table, frame)
+
+        def wrapped(scenes):  # noqa: ANN001, ANN202
+            sizes.extend(len(s) for s in scenes)
+            return score(scenes)
+        return wrapped
+
+    run.scorer_for = recording  # type: ignore[method-assign]
+    result = run.run(tmp_path / "p", association=association, max_nodes=30, refine=False)
+    assert sizes and max(sizes) <= 30
+    assert result.stats.capped > 0  # the street's windows / scenes hold more than 30 boxes

@@ -142,7 +142,8 @@ def scene_detections(scenes: Sequence[Sequence[int]], det_image: np.ndarray
 
 
 def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
-                          table: DetectionTable, store: PartialStore, options: MapOptions
+                          table: DetectionTable, store: PartialStore, options: MapOptions,
+                          on_capped: Callable[[int], None] | None = None
                           ) -> tuple[list[np.ndarray], np.ndarray]:
     """Stage B with resume: every scene's objects, in scene batches stored as they finish."""
     done, groups, scores = store.load_scenes()
@@ -152,8 +153,12 @@ def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],
     for start in range(0, len(todo), options.scene_batch):
         batch = todo[start:start + options.scene_batch]
         # Scenes without detections need no GNN pass.
+        over = 0
         for s in batch:
+            over += len(per_scene[s]) > options.max_nodes
             per_scene[s] = capped_scene(per_scene[s], table.score, options.max_nodes)
+        if on_capped is not None:
+            on_capped(over)
         with_dets = [s for s in batch if len(per_scene[s])]
         probs = dict(zip(with_dets, scorer([per_scene[s] for s in with_dets]), strict=True))
         batch_groups, batch_scores = [], []
@@ -191,7 +196,8 @@ def camera_hfov_deg(images: MapImages) -> np.ndarray:
 
 
 def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: DetectionTable,
-                           det_pos: np.ndarray, store: PartialStore, options: MapOptions
+                           det_pos: np.ndarray, store: PartialStore, options: MapOptions,
+                           on_capped: Callable[[int], None] | None = None
                            ) -> list[np.ndarray]:
     """Stage B over the whole map: window edge scores, one clustering per tile; each
     finished tile is stored, so a resumed run skips it. Returns the map objects'
@@ -207,4 +213,4 @@ def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: Detect
 
     assert options.cluster is not None and options.edge_thr is not None
     return associate_map(cameras, table.image, table.score, det_pos, scorer, options.cluster,
-                         options.edge_thr, window, done, save)
+                         options.edge_thr, window, done, save, on_capped)

@@ -64,16 +64,22 @@ class CameraSet:
 
 def tile_edges(tile: Tile, cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarray,
                scorer: WindowScorer, options: WindowOptions,
-               dets_of_camera: Sequence[np.ndarray]) -> EdgeRecords:
+               dets_of_camera: Sequence[np.ndarray],
+               on_capped: Callable[[int], None] | None = None) -> EdgeRecords:
     """The aggregated edge scores of one tile's windows (seeds: the tile's cameras, whose
-    windows hold only the tile's cameras)."""
+    windows hold only the tile's cameras). on_capped(count): how many windows held more
+    than options.max_nodes detections (their farthest cameras were left out)."""
     local = tile.cameras
     windows = camera_windows(cameras.pos[local], options.radius_m,
                              pinhole=cameras.pinhole[local],
                              heading_deg=cameras.heading_deg[local])
     windows = [local[w] for w in windows]
     counts = np.array([len(d) for d in dets_of_camera], dtype=np.int64)
-    windows = [cap_window(w, counts, options.max_nodes) for w in windows]
+    capped = [cap_window(w, counts, options.max_nodes) for w in windows]
+    if on_capped is not None:
+        on_capped(sum(len(c) < len(w) or counts[w[0]] > options.max_nodes
+                      for c, w in zip(capped, windows, strict=True)))
+    windows = capped
     records = score_windows(scorer, windows, dets_of_camera, det_image, det_score,
                             options.max_nodes, options.floor, options.batch)
     keys, per_pair = camera_pair_windows(windows, len(cameras.pos))
@@ -84,7 +90,8 @@ def tile_edges(tile: Tile, cameras: CameraSet, det_image: np.ndarray, det_score:
 def associate_tile(tile: Tile, cameras: CameraSet, det_image: np.ndarray,
                    det_score: np.ndarray, det_pos: np.ndarray, scorer: WindowScorer,
                    method: str, threshold: float, options: WindowOptions,
-                   dets_of_camera: Sequence[np.ndarray]) -> list[np.ndarray]:
+                   dets_of_camera: Sequence[np.ndarray],
+                   on_capped: Callable[[int], None] | None = None) -> list[np.ndarray]:
     """The objects (member detection arrays) one tile finds among its cameras' detections,
     all of them: the caller keeps those the tile owns."""
     dets = np.concatenate([dets_of_camera[c] for c in tile.cameras]) if len(tile.cameras) \
@@ -92,7 +99,8 @@ def associate_tile(tile: Tile, cameras: CameraSet, det_image: np.ndarray,
     if len(dets) == 0:
         return []
     dets = np.sort(dets)
-    edges = tile_edges(tile, cameras, det_image, det_score, scorer, options, dets_of_camera)
+    edges = tile_edges(tile, cameras, det_image, det_score, scorer, options, dets_of_camera,
+                       on_capped)
     local = np.searchsorted(dets, edges.i), np.searchsorted(dets, edges.j)
     labels = cluster_sparse(len(dets), local[0], local[1], edges.p, det_image[dets], method,
                             threshold)
@@ -105,15 +113,16 @@ def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarr
                   det_pos: np.ndarray, scorer: WindowScorer, method: str = "cannot_link",
                   threshold: float = 0.5, options: WindowOptions | None = None,
                   done: dict[int, list[np.ndarray]] | None = None,
-                  on_tile: Callable[[int, list[np.ndarray]], None] | None = None
-                  ) -> list[np.ndarray]:
+                  on_tile: Callable[[int, list[np.ndarray]], None] | None = None,
+                  on_capped: Callable[[int], None] | None = None) -> list[np.ndarray]:
     """Map objects (each an array of detection indices) from window association, tile by
     tile.
 
     det_image (N,) camera index, det_score (N,), det_pos (N, 2) per-view positions in
     metres (they place an object in its tile: the mean of its views). done: objects of
     tiles already finished (tile index -> objects), for resume; on_tile(t, objects) is
-    called as each tile finishes. Each tile keeps the objects it owns; a detection kept
+    called as each tile finishes; on_capped(count) with each tile's windows over
+    options.max_nodes. Each tile keeps the objects it owns; a detection kept
     by an earlier tile is not given to a later one.
     """
     options = options or WindowOptions()
@@ -130,7 +139,7 @@ def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarr
             kept = done[t]
         else:
             found = associate_tile(tile, cameras, det_image, det_score, det_pos, scorer,
-                                   method, threshold, options, dets_of_camera)
+                                   method, threshold, options, dets_of_camera, on_capped)
             centres = np.array([det_pos[g].mean(axis=0) for g in found]).reshape(-1, 2)
             owner = owning_tile(tiles, centres)
             kept = [g for g, o in zip(found, owner, strict=True) if o == t]

@@ -120,6 +120,7 @@ class MapStats:
     mean_views: float = float("nan")
     refine_outliers: int = 0
     nested_duplicates: int = 0
+    capped: int = 0
     refine_moved_beyond_4sigma: int = 0
     camera_shift_m: float = float("nan")
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))

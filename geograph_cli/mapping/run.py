@@ -118,25 +118,34 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.scenes = sum(1 for s in scenes_ok if s)
     stats.single_view_scenes = sum(1 for s in scenes_ok if len(s) == 1)
     places = localise(table, frame)
+    def capped(count: int) -> None:
+        stats.capped += count
+
     scorer = combined_scorer(scorer_for(table, frame),
                              GeometryEdgeScorer(places.pos, places.cam, table.image),
                              options.edges)
     if options.association == "windows":
         cameras = map_cameras(images, frame)
         cameras.usable = ok
-        groups = run_window_association(scorer, cameras, table, places.pos, store, options)
+        groups = run_window_association(scorer, cameras, table, places.pos, store, options,
+                                        capped)
         t1 = time.perf_counter()
         labels = labels_from_objects(groups, len(table))
         fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
                              table.label, table.image)
     else:
-        groups, group_score = run_association_stage(scorer, scenes_ok, table, store, options)
+        groups, group_score = run_association_stage(scorer, scenes_ok, table, store, options,
+                                                    capped)
         t1 = time.perf_counter()
         labels, fused = merge_and_fuse(groups, group_score, table, places,
                                        options.merge_radius_m)
     for message in store.take_dropped():
         issue(message)
     stats.add_time("associate", t1 - t0)
+    if stats.capped:
+        issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
+              f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
+              "highest-scoring boxes) were kept")
     shifts = None
     if options.refine and len(fused.east):
         t2 = time.perf_counter()
