@@ -80,6 +80,16 @@ class _InterruptingOs:
 
 
 def test_ctrl_c_between_the_renames_keeps_data(prepared, tmp_path, cli, monkeypatch) -> None:
+    # As in a terminal: Python's own Ctrl-C handler (a shell starts background jobs, as CI
+    # may run us, with SIGINT ignored).
+    previous = signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        _ctrl_c_between_the_renames(prepared, tmp_path, cli, monkeypatch)
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
+def _ctrl_c_between_the_renames(prepared, tmp_path, cli, monkeypatch) -> None:  # noqa: ANN001
     fake = _InterruptingOs()
     monkeypatch.setattr(prepare_module, "os", fake)
     res = cli("prepare", tmp_path / "src", "--out", prepared, "--overwrite")
