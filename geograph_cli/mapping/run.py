@@ -118,7 +118,8 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.scenes = sum(1 for s in scenes_ok if s)
     stats.single_view_scenes = sum(1 for s in scenes_ok if len(s) == 1)
     places = localise(table, frame)
-    def capped(count: int) -> None:
+
+    def capped(count: int) -> None:  # windows / scenes over options.max_nodes
         stats.capped += count
 
     scorer = combined_scorer(scorer_for(table, frame),
@@ -192,13 +193,13 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
     alive = np.bincount(kept[kept >= 0], minlength=len(pos)) > 0
     kept = drop_objects(kept, alive)
     new_places = DetectionPlaces(refined.det_pos, refined.det_cam, refined.det_bearing_deg)
-    refused = fuse_objects(kept, new_places.pos, new_places.cam, new_places.bearing_deg,
+    refit = fuse_objects(kept, new_places.pos, new_places.cam, new_places.bearing_deg,
                            table.score, table.label, table.image)
     obj = refined.obj_pos[alive]
     unc = refined.uncertainty_m[alive]
-    unc = np.where(np.isfinite(unc), unc, refused.uncertainty_m)
-    refused = replace(refused, east=obj[:, 0].copy(), north=obj[:, 1].copy(), uncertainty_m=unc)
-    return kept, refused, new_places, (refined.camera_shift_m, refined.heading_shift_deg)
+    unc = np.where(np.isfinite(unc), unc, refit.uncertainty_m)
+    refit = replace(refit, east=obj[:, 0].copy(), north=obj[:, 1].copy(), uncertainty_m=unc)
+    return kept, refit, new_places, (refined.camera_shift_m, refined.heading_shift_deg)
 
 
 def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
