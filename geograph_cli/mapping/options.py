@@ -76,7 +76,7 @@ class MapOptions:
     object_score: str = "evidence"
     refine: bool = True
     edges: str = "mean"
-    nested_overlap: float = 0.7
+    nested_overlap: float = 0.6
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None

@@ -146,7 +146,7 @@ def map_command(
     max_nodes: int = typer.Option(256, "--max-nodes",
                                   help="Most detections in one window or scene."),
     nested_overlap: float = typer.Option(
-        0.7, "--nested-overlap",
+        0.6, "--nested-overlap",
         help="Drop a box this much inside a stronger box of its class and image "
              "(intersection over its area; 1 keeps all)."),
     edges: str = typer.Option(
