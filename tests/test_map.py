@@ -225,3 +225,30 @@ def test_windows_and_scenes_are_capped_at_max_nodes(street, tmp_path, associatio
     result = run.run(tmp_path / "p", association=association, max_nodes=30, refine=False)
     assert sizes and max(sizes) <= 30
     assert result.stats.capped > 0  # the street's windows / scenes hold more than 30 boxes
+
+
+def test_a_failed_adjustment_keeps_the_gps_poses_and_says_so(noisy_street, tmp_path,
+                                                              monkeypatch) -> None:
+    import geograph_cli.mapping.refine as refine_module
+
+    def fail(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        raise np.linalg.LinAlgError("reduced camera matrix is not positive definite")
+
+    monkeypatch.setattr(refine_module, "refine_cameras", fail)
+    run = TruthRun(noisy_street, views=4)
+    plain = run.run(tmp_path / "a", refine=False)
+    from map_fixtures import FEATURES
+
+    from geograph_cli.mapping.options import MapOptions
+    from geograph_cli.mapping.run import run_map
+    from geograph_cli.mapping.store import PartialStore
+
+    messages: list[str] = []
+    store = PartialStore(tmp_path / "b")
+    store.open({"test": 1}, False)
+    result = run_map(run.images, run.scenes, ["tree"], run.detect, run.scorer_for,
+                     run.localise, store, MapOptions(nested_overlap=1.0, edges="gnn"), FEATURES,
+                     issue=messages.append)
+    assert any("refine:" in m and "GPS poses" in m for m in messages)
+    assert result.camera_shift_m is not None and not result.camera_shift_m.any()
+    np.testing.assert_allclose(result.fused.east, plain.fused.east)

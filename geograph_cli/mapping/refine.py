@@ -108,7 +108,8 @@ def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
     try:
         sol = refine_cameras(gps, table.image[rows], labels[rows], places.bearing_deg[rows],
                              sigma[rows], obj_pos, rng[rows], settings)
-    except np.linalg.LinAlgError as exc:
+    except (np.linalg.LinAlgError, ValueError) as exc:
+        # A degenerate block (or inputs the solver refuses) must not cost the whole map.
         raise RefineError(f"the adjustment did not solve ({exc})") from None
     shift = sol.camera_shift_m
     turn = sol.heading_shift_deg
