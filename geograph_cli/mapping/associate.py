@@ -24,6 +24,7 @@ from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_
 from geograph_cli.mapping.global_association import CameraSet, WindowOptions, associate_map
 from geograph_cli.mapping.options import MapOptions
 from geograph_cli.mapping.store import PartialStore
+from geograph_cli.mapping.windows import detections_by_camera
 from geograph_cli.model.geograph import GeoGraphModel, node_geometry, node_inputs_from_features
 
 EdgeScorer = Callable[[list[np.ndarray]], list[np.ndarray]]
@@ -132,13 +133,11 @@ def associate_scene(edge_scores: np.ndarray, dets: np.ndarray, det_image: np.nda
 def scene_detections(scenes: Sequence[Sequence[int]], det_image: np.ndarray
                      ) -> list[np.ndarray]:
     """Each scene's detection indices (its images' detections, images in scene order)."""
-    order = np.argsort(det_image, kind="stable")
-    starts = np.searchsorted(det_image[order], np.arange(int(det_image.max(initial=-1)) + 2))
-    def of(image: int) -> np.ndarray:
-        if image + 1 >= len(starts):
-            return np.zeros(0, np.int64)
-        return order[starts[image]:starts[image + 1]]
-    return [np.concatenate([of(i) for i in s]) if s else np.zeros(0, np.int64) for s in scenes]
+    num_images = max(int(det_image.max(initial=-1)),
+                     max((max(s) for s in scenes if len(s)), default=-1)) + 1
+    per_image = detections_by_camera(np.asarray(det_image), num_images)
+    return [np.concatenate([per_image[i] for i in s]) if len(s) else np.zeros(0, np.int64)
+            for s in scenes]
 
 
 def run_association_stage(scorer: EdgeScorer, scenes: Sequence[Sequence[int]],

@@ -88,7 +88,7 @@ def tile_edges(tile: Tile, cameras: CameraSet, det_image: np.ndarray, det_score:
 
 
 def associate_tile(tile: Tile, cameras: CameraSet, det_image: np.ndarray,
-                   det_score: np.ndarray, det_pos: np.ndarray, scorer: WindowScorer,
+                   det_score: np.ndarray, scorer: WindowScorer,
                    method: str, threshold: float, options: WindowOptions,
                    dets_of_camera: Sequence[np.ndarray],
                    on_capped: Callable[[int], None] | None = None) -> list[np.ndarray]:
@@ -138,7 +138,7 @@ def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarr
         if t in done:
             kept = done[t]
         else:
-            found = associate_tile(tile, cameras, det_image, det_score, det_pos, scorer,
+            found = associate_tile(tile, cameras, det_image, det_score, scorer,
                                    method, threshold, options, dets_of_camera, on_capped)
             centres = np.array([det_pos[g].mean(axis=0) for g in found]).reshape(-1, 2)
             owner = owning_tile(tiles, centres)
