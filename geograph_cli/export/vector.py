@@ -108,6 +108,15 @@ def _column(values: object, n: int, dtype: type | str, name: str) -> np.ndarray:
     return arr
 
 
+def _extra_columns(extra: Mapping[str, np.ndarray] | None, n: int) -> dict[str, np.ndarray]:
+    """Extra layer columns (name -> (n,) values), each keeping its own dtype."""
+    out = {}
+    for name, values in (extra or {}).items():
+        values = np.asarray(values)
+        out[name] = _column(values, n, values.dtype.type, name)
+    return out
+
+
 def _finite_or_nan(values: np.ndarray) -> np.ndarray:
     """Infinite floats as NaN: GeoJSON has no infinity and NaN reads back as missing."""
     out = np.asarray(values, dtype=float).copy()
@@ -149,10 +158,7 @@ def objects_layer(lat: np.ndarray, lon: np.ndarray, score: np.ndarray,
         "n_views": _column(n_views, n, np.int64, "n_views"),
         "uncertainty_m": _column(uncertainty_m, n, float, "uncertainty_m"),
     }
-    for name, values in (extra or {}).items():
-        values = np.asarray(values)
-        columns[name] = _column(values, n, values.dtype.type, name)
-    return points_layer(lat, lon, columns)
+    return points_layer(lat, lon, {**columns, **_extra_columns(extra, n)})
 
 
 def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,
@@ -185,10 +191,7 @@ def cameras_layer(lat: np.ndarray, lon: np.ndarray, heading_deg: np.ndarray,
         "image": _column(image, n, object, "image"),
         "heading": _column(heading_deg, n, float, "heading"),
     }
-    for name, values in (extra or {}).items():
-        values = np.asarray(values)
-        columns[name] = _column(values, n, values.dtype.type, name)
-    return points_layer(lat, lon, columns)
+    return points_layer(lat, lon, {**columns, **_extra_columns(extra, n)})
 
 
 def rays_layer(cam_lat: np.ndarray, cam_lon: np.ndarray, end_lat: np.ndarray,
