@@ -72,6 +72,84 @@ def test_detector_stage_then_init_detector(cli, tiny_data, tmp_path) -> None:
     assert not torch.equal(joint.model_state[f"detector.{name}"], torch.zeros(1))
 
 
+def test_association_stage_trains_the_gnn_on_a_frozen_detector(cli, tiny_data, tmp_path
+                                                                 ) -> None:
+    det_run = tmp_path / "det"
+    res = cli("train", "--stage", "detector", "--data", tiny_data, "--out", det_run,
+              "--max-steps", "2", *TINY)
+    assert res.code == 0, res.stderr
+    det = load_checkpoint(det_run / LAST_NAME)
+    res = cli("train", "--stage", "association", "--data", tiny_data, "--out",
+              tmp_path / "assoc", "--max-steps", "2", "--init-detector", det_run, *TINY)
+    assert res.code == 0, res.stderr
+    summary = json.loads(res.stdout)
+    assert {"train_reid", "train_geo", "val_cluster_f1"} <= set(summary["last"])
+    assert "train_det" not in summary["last"]  # no detection loss is optimised
+    ckpt = load_checkpoint(tmp_path / "assoc" / LAST_NAME)
+    assert ckpt.model_kind == "geograph" and ckpt.step == 2
+    # The detector's weights and BatchNorm statistics are the detector run's, unchanged;
+    # the GNN's moved.
+    for name, tensor in det.model_state.items():
+        assert torch.equal(ckpt.model_state[f"detector.{name}"], tensor), name
+    fresh = build_task("geograph", ckpt.model_config, ckpt.classes, load_weights=False,
+                       seed=0, stage="association")
+    fresh.model.load_state_dict(ckpt.model_state)
+    assert type(fresh).__name__ == "AssociationTask"
+    # Resume rebuilds the same stage from the checkpoint alone.
+    res = cli("train", "--data", tiny_data, "--out", tmp_path / "assoc", "--max-steps", "3",
+              "--resume", *TINY)
+    assert res.code == 0, res.stderr
+    resumed = load_checkpoint(tmp_path / "assoc" / LAST_NAME)
+    assert resumed.step == 3
+    for name, tensor in det.model_state.items():
+        assert torch.equal(resumed.model_state[f"detector.{name}"], tensor), name
+
+
+def test_cached_detector_outputs_give_the_same_losses(tiny_data) -> None:
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.model.config import DetectorConfig
+    from geograph_cli.model.geograph import GeoGraphConfig
+    from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
+    from geograph_cli.training.tasks import AssociationTask
+
+    dataset = PreparedDataset.open(tiny_data)
+    det = DetectorConfig(num_classes=1, image_size=(128, 256), fpn_channels=16, fpn_cells=1,
+                         head_repeats=1, pretrained=False)
+    config = GeoGraphConfig(detector=det, gnn_hidden=16)
+    scenes = SceneDataset(dataset.scenes_in("train")[:2], dataset.cameras, dataset.annotations,
+                          dataset.image_path, dataset.classes, det.image_size,
+                          AugmentConfig.off())
+    batch = collate_scenes([scenes[0], scenes[1]])
+    losses = []
+    for cache in (False, True, True):
+        torch.manual_seed(0)
+        task = AssociationTask(config, ["tree"], load_weights=False, cache_outputs=cache)
+        module = task.loss_module()
+        module.train()
+        first = module(batch)
+        again = module(batch)  # the second call of a cached module reads the cache
+        losses.append((float(first["total"].detach()), float(again["total"].detach())))
+        if cache:
+            assert len(module.cache) == batch.num_views
+    assert losses[0] == pytest.approx(losses[1], rel=1e-6)
+    assert losses[1] == pytest.approx(losses[2], rel=1e-6)
+
+
+def test_association_stage_needs_a_detector(cli, tiny_data, tmp_path) -> None:
+    res = cli("train", "--stage", "association", "--data", tiny_data, "--out", tmp_path / "a",
+              *TINY)
+    assert res.code == 2 and "--init-detector" in res.stderr
+    assert len(res.stderr.strip().splitlines()) == 1
+    assert not (tmp_path / "a").exists()
+
+
+def test_cli_stage_names_are_the_librarys() -> None:
+    from geograph_cli.cli.commands.train import STAGES
+    from geograph_cli.training.tasks import TRAIN_STAGES
+
+    assert STAGES == TRAIN_STAGES
+
+
 @pytest.mark.parametrize(
     ("args", "message"),
     [

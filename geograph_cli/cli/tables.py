@@ -90,6 +90,33 @@ def methods_table(methods: dict[str, dict[str, float] | str], views: int | None,
     return table
 
 
+def comparison_table(summaries: dict[str, dict[str, float] | str],
+                     maps: dict[str, MapEvaluation], title: str) -> Table:
+    """GeoGraph beside the geometry-only baseline: the scenes' group F1 and re-ID mAP, and
+    each method's map against the truth (objects per true object, F1 at 2 and 4 m, error)."""
+    table = Table(title=title)
+    for name in ("method", "group F1", "re-ID mAP", "map objects", "per true", "P@4 m",
+                 "R@4 m", "F1@4 m", "F1@2 m", "map MAE m"):
+        table.add_column(name, justify="left" if name == "method" else "right")
+    for key in ("ours", "geometry"):
+        scene = summaries.get(key)
+        scene = scene if isinstance(scene, dict) else {}
+        cells = [_fmt(scene.get("cluster_f1")), _fmt(scene.get("reid_map"))]
+        if key in maps:
+            m = maps[key].metrics
+            at4, at2 = m.at(4.0), m.at(2.0)
+            cells += [str(m.n_pred), _fmt(m.objects_per_true, 2), _fmt(at4.precision),
+                      _fmt(at4.recall), _fmt(at4.f1), _fmt(at2.f1), _fmt(m.error.mean_m, 2)]
+        else:
+            cells += ["-"] * 7
+        table.add_row(METHOD_TITLES[key], *cells)
+    table.caption = ("one model, one detector: group F1 and re-ID mAP over the dataset's scenes "
+                     "(geometry only: the detections clustered by bearings and flat-ground "
+                     "ranges); the maps over the whole city (geometry only: geograph map "
+                     "--edges geometry, edge scores from geometry alone, the GNN unused)")
+    return table
+
+
 def class_table(summary: dict[str, float], classes: list[str]) -> Table:
     """Detection AP@0.5 per class."""
     table = Table(title="detection AP@0.5 per class")

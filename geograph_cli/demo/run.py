@@ -1,16 +1,23 @@
 """``geograph demo`` as a library: the whole job on a small synthetic city, in minutes.
 
-synth -> prepare -> group -> train (the detector alone, then end to end from it, in a
-bounded wall time, CPU) -> map the test
-split to a GeoPackage -> eval (the map against the truth, and the model with the
-geometry-only baseline) -> JSON and PNG figures. Every stage calls the library, not a
-subprocess; the artefacts go under one folder:
+Two ways, both on a fresh city the model never saw:
+
+- with a model (``run_demo(out, cfg, log, model=...)``; the CLI passes the packaged
+  reference model by default): synth -> prepare -> map the whole city twice from the same
+  model, GeoGraph's association and the geometry-only one -> eval (both maps against the
+  truth, and the model's scenes with the geometry-only baseline) -> JSON and PNG figures;
+- without one (``geograph demo --train``): synth -> prepare -> group -> train (the
+  detector alone, then end to end from it, in a bounded wall time, CPU) -> map the test
+  split -> eval, as above.
+
+Every stage calls the library, not a subprocess; the artefacts go under one folder:
 
     OUT/world/        the synthetic city (Pasadena VOC layout + truth CSVs)
     OUT/data/         the prepared index (index.gpkg)
-    OUT/run/          the training run (best.pt, last.pt, log.jsonl, config.json)
-    OUT/run/detector/ its first stage, the detector alone
-    OUT/map.gpkg      the test split's map (objects, detections, cameras, rays)
+    OUT/run/          the training run (best.pt, last.pt, log.jsonl, config.json; --train)
+    OUT/run/detector/ its first stage, the detector alone (--train)
+    OUT/map.gpkg      the map (objects, detections, cameras, rays)
+    OUT/map_geometry.gpkg  the geometry-only map of the same images (with a model)
     OUT/eval.json     every figure
     OUT/plots/        error histograms, precision/recall curves, error maps (PNG)
 """
@@ -70,6 +77,7 @@ class DemoConfig:
     bn_recalibration_scenes: int = 20
     # The detector alone first (README, "Design"); each stage gets at least one step.
     detector_fraction: float = 0.5
+    max_range_m: float = 70.0  # trees annotated up to this far from a camera (synth)
 
     def __post_init__(self) -> None:
         if not 0.0 < self.detector_fraction < 1.0:
@@ -86,9 +94,19 @@ class DemoConfig:
         return (det_s, det_steps), (total - det_s, max(1, self.max_steps - det_steps))
 
 
+# The city a packaged model is shown on: panoramas like the reference model's training
+# city (1024x512, trees annotated within 40 m), another seed, small enough for 2 minutes.
+REFERENCE_CITY = {"cameras": 40, "width": 1024, "height": 512, "max_range_m": 40.0}
+
+
 @dataclass
 class DemoResult:
-    """What the demo made: artefact paths by name, the evaluations, stage seconds."""
+    """What the demo made: artefact paths by name, the evaluations, stage seconds.
+
+    map_eval: GeoGraph's map against the truth; map_evals: every map by method ('ours',
+    and 'geometry' when a given model mapped the city a second time); train: the training
+    summary (empty when a given model was used); model: the checkpoint that mapped.
+    """
 
     paths: dict[str, Path]
     map_eval: MapEvaluation | None
@@ -97,14 +115,18 @@ class DemoResult:
     classes: list[str]
     train: dict[str, Any]
     seconds: dict[str, float] = field(default_factory=dict)
+    map_evals: dict[str, MapEvaluation] = field(default_factory=dict)
+    model: Path | None = None
 
 
 def _timed(seconds: dict[str, float], stage: str, started: float) -> None:
     seconds[stage] = round(time.perf_counter() - started, 1)
 
 
-def make_city(out: Path, cfg: DemoConfig) -> tuple[Path, Path]:
-    """Synthesise, prepare and group the city -> (world folder, prepared folder)."""
+def make_city(out: Path, cfg: DemoConfig, overlapping_scenes: bool = True
+              ) -> tuple[Path, Path]:
+    """Synthesise, prepare and (for training, overlapping_scenes) group the city ->
+    (world folder, prepared folder)."""
     from geograph_cli.data.grouping import group_cameras
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.data.prepare import prepare_dataset
@@ -113,8 +135,11 @@ def make_city(out: Path, cfg: DemoConfig) -> tuple[Path, Path]:
     world, data = out / "world", out / "data"
     generate_city(SynthConfig(cameras=cfg.cameras, width=cfg.width, height=cfg.height,
                               seed=cfg.seed, val_fraction=cfg.val_fraction,
-                              test_fraction=cfg.test_fraction), world)
+                              test_fraction=cfg.test_fraction, max_range_m=cfg.max_range_m),
+                  world)
     prepare_dataset(world, data)
+    if not overlapping_scenes:
+        return world, data
     dataset = PreparedDataset.open(data)
     # Every image also seeds a scene of its nearest cameras: overlapping scenes give the
     # GNN more training graphs than the dataset's disjoint ones.
@@ -223,8 +248,10 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
             "last": result.metrics, "best": result.best}
 
 
-def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
-    """Map the test split's images with the trained model -> the GeoPackage (mapping.run)."""
+def map_split(data: Path, model: Path, out_map: Path, log: Log, split: str | None = "test",
+              edges: str | None = None) -> Path:
+    """Map a split's images (None: all) with the model -> the GeoPackage (mapping.run);
+    edges: MapOptions.edges (None: the default, GNN and geometry together)."""
     from geograph_cli.mapping.options import MapOptions
     from geograph_cli.mapping.run import MapProgress, map_run
 
@@ -232,11 +259,47 @@ def map_test_split(data: Path, run: Path, out_map: Path, log: Log) -> Path:
         def issue(self, message: str) -> None:
             log(message)
 
-    options = MapOptions(workers=0, split="test", device="cpu", all_cores=False,
+    options = MapOptions(workers=0, split=split, device="cpu", all_cores=False,
                          overwrite=True)
-    done = map_run(data, run, out_map, options, Logged())
-    log(f"mapped {len(done.result.images)} test images: {done.stats.objects} objects")
+    if edges is not None:
+        options = replace(options, edges=edges)
+    done = map_run(data, model, out_map, options, Logged())
+    log(f"mapped {len(done.result.images)} images ({edges or 'default'} edges): "
+        f"{done.stats.objects} objects")
     return out_map
+
+
+def run_demo_with_model(out: Path, cfg: DemoConfig, model: Path, log: Log = print
+                        ) -> DemoResult:
+    """A trained model on a fresh city (which must not be the one it learnt from): the
+    whole city mapped twice from the same model, GeoGraph's association and the
+    geometry-only one, both maps and the model's scenes scored against the truth."""
+    from geograph_cli.evaluation.map import evaluate_map_file
+    from geograph_cli.evaluation.run import evaluate_run
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    seconds: dict[str, float] = {}
+    t = time.perf_counter()
+    log(f"synthesising a city of {cfg.cameras} panoramas ({cfg.width}x{cfg.height}, "
+        f"seed {cfg.seed})")
+    world, data = make_city(out, cfg, overlapping_scenes=False)
+    _timed(seconds, "city", t)
+
+    t = time.perf_counter()
+    maps = {"ours": map_split(data, model, out / "map.gpkg", log, split=None),
+            "geometry": map_split(data, model, out / "map_geometry.gpkg", log, split=None,
+                                  edges="geometry")}
+    _timed(seconds, "map", t)
+
+    t = time.perf_counter()
+    map_evals = {k: evaluate_map_file(p, data, None, 4.0) for k, p in maps.items()}
+    scored = evaluate_run(model, data, None, baselines=True)
+    _timed(seconds, "eval", t)
+    paths = {"world": world, "data": data, "model": model, "map": maps["ours"],
+             "map (geometry only)": maps["geometry"]}
+    return DemoResult(paths, map_evals["ours"], scored.runs["ours"], scored.summaries,
+                      scored.classes, {}, seconds, map_evals, model)
 
 
 def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
@@ -259,7 +322,7 @@ def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     log(f"trained {train['steps']} steps in {train['seconds']} s")
 
     t = time.perf_counter()
-    map_path = map_test_split(data, run, out / "map.gpkg", log)
+    map_path = map_split(data, run, out / "map.gpkg", log)
     _timed(seconds, "map", t)
 
     t = time.perf_counter()
@@ -269,7 +332,7 @@ def run_demo(out: Path, cfg: DemoConfig, log: Log = print) -> DemoResult:
     _timed(seconds, "eval", t)
     paths = {"world": world, "data": data, "run": run, "map": map_path}
     return DemoResult(paths, map_eval, scored.runs["ours"], scored.summaries, scored.classes,
-                      train, seconds)
+                      train, seconds, {"ours": map_eval}, run)
 
 
 def demo_payload(result: DemoResult, cfg: DemoConfig) -> dict[str, Any]:
@@ -282,4 +345,8 @@ def demo_payload(result: DemoResult, cfg: DemoConfig) -> dict[str, Any]:
     }
     if result.map_eval is not None:
         payload["haversine"] = result.map_eval.metrics.to_dict()
+    if result.map_evals:
+        payload["maps"] = {k: ev.metrics.to_dict() for k, ev in result.map_evals.items()}
+    if result.model is not None:
+        payload["model_used"] = str(result.model)
     return payload

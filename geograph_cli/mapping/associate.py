@@ -64,7 +64,7 @@ class ModelEdgeScorer:
         x = node_inputs_from_features(self.model, batch, feats, view, geometry)
         sizes = [len(d) for d in scenes]
         logits, _ = self.model.edge_logits(list(torch.split(x, sizes)))
-        probs = torch.sigmoid(logits).double().cpu().numpy()
+        probs = self.model.edge_probabilities(logits).double().cpu().numpy()
         return [probs[s, :n, :n] for s, n in enumerate(sizes)]
 
 

@@ -7,7 +7,7 @@ east/north frame in metres, centred on ``scene_origin``.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import torch
@@ -54,6 +54,11 @@ class SceneBatch:
     @property
     def num_views(self) -> int:
         return int(self.images.shape[0])
+
+    def without_images(self) -> SceneBatch:
+        """The same batch without its pixels (labels, poses and metadata kept), to hold
+        many batches' annotations in memory."""
+        return replace(self, images=self.images.new_zeros((0,)))
 
     def to(self, device: torch.device | str) -> SceneBatch:
         """The same batch with its tensors on device."""

@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import os
 import tempfile
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +56,15 @@ def save_checkpoint(path: Path, ckpt: Checkpoint) -> None:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
+
+
+def inference_checkpoint(ckpt: Checkpoint, dtype: torch.dtype = torch.float16) -> Checkpoint:
+    """The weights to ship: floating tensors cast to dtype (fp16 halves the file), the
+    optimiser state and RNG state dropped; configs, classes, counters and metrics kept.
+    Loading casts the weights back to the model's own dtype (load_state_dict copies)."""
+    state = {k: v.to(dtype) if v.is_floating_point() else v
+             for k, v in ckpt.model_state.items()}
+    return replace(ckpt, model_state=state, optimizer_state=None, rng_state={})
 
 
 def resolve_checkpoint(model: Path) -> Path:

@@ -12,7 +12,7 @@ through the features every loss reaches the backbone.
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, field, fields
+from dataclasses import asdict, dataclass, field, fields, replace
 from typing import Any
 
 import numpy as np
@@ -78,8 +78,12 @@ class GeoGraphConfig:
     metric node inputs; min_depression_deg clamps the flat-ground projection at the horizon;
     max_*: the training graph's node budget (graph.NodeCaps);
     *_weight: loss weights; edge_focal_*: the edge focal loss, by default alpha 0.5 and
-    gamma 0 (balanced cross-entropy): its probabilities are calibrated, so the 0.5
-    threshold means "more likely the same object than not" (README, the model);
+    gamma 0 (balanced cross-entropy);
+    edge_logit_scale / edge_logit_bias: Platt calibration applied at inference,
+    p = sigmoid(scale * logit + bias), fitted on the validation scenes after each epoch
+    (training.calibration): the training graphs sample their negatives, so raw
+    probabilities over a scene's full graph are too high, and the 0.5 threshold should
+    mean "more likely the same object than not" (README, the model);
     geo_hidden / geo_scale_m: geo net width and the unit (metres) of its output and loss;
     cluster / edge_threshold: how inference turns edge scores into objects.
     """
@@ -107,6 +111,8 @@ class GeoGraphConfig:
     geo_scale_m: float = 10.0
     cluster: str = "cannot_link"
     edge_threshold: float = 0.5
+    edge_logit_scale: float = 1.0
+    edge_logit_bias: float = 0.0
 
     def __post_init__(self) -> None:
         choices = {"gnn_aggregation": AGGREGATIONS, "edge_head": EDGE_HEADS,
@@ -124,6 +130,8 @@ class GeoGraphConfig:
             raise ValueError("loss weights must be >= 0")
         if not 0.0 < self.edge_threshold < 1.0:
             raise ValueError(f"edge_threshold must be in (0, 1), got {self.edge_threshold}")
+        if not self.edge_logit_scale > 0:
+            raise ValueError(f"edge_logit_scale must be > 0, got {self.edge_logit_scale}")
         NodeCaps(self.max_pos_per_object_view, self.max_neg_per_view, self.max_nodes_per_scene)
 
     @property
@@ -176,6 +184,11 @@ class GeoGraphModel(nn.Module):
         """Per-scene node inputs (n_s, node_dim) -> edge logits (S, N, N), node mask (S, N)."""
         x, mask = pad_nodes(node_inputs)
         return self.edge_head(self.gnn(x, mask)), mask
+
+    def edge_probabilities(self, logits: torch.Tensor) -> torch.Tensor:
+        """Edge logits (any shape) -> calibrated same-object probabilities (same shape)."""
+        cfg = self.config
+        return torch.sigmoid(cfg.edge_logit_scale * logits + cfg.edge_logit_bias)
 
 
 @dataclass
@@ -385,7 +398,7 @@ def infer_scenes(model: GeoGraphModel, batch: SceneBatch, score_thr: float = 0.3
                 flat.new_zeros(0, 4)
             graphs.append((nodes, *_scene_graph(model, batch, output, flat, nodes, boxes)))
         logits, mask = model.edge_logits([x for _, x, _ in graphs])
-        probs = torch.sigmoid(logits)
+        probs = model.edge_probabilities(logits)
         return [
             _scene_result(model, batch, s, views, nodes, geometry, detections,
                           probs[s, : len(nodes), : len(nodes)], edge_thr, method)
@@ -393,6 +406,16 @@ def infer_scenes(model: GeoGraphModel, batch: SceneBatch, score_thr: float = 0.3
         ]
     finally:
         model.train(was_training)
+
+
+def recluster_scene(result: SceneResult, edge_scores: np.ndarray, origin: tuple[float, float],
+                    edge_thr: float, method: str) -> SceneResult:
+    """The same scene's detections and refined positions under new edge scores (d, d):
+    clusters and per-object summaries redone (origin: the scene's lat, lon degrees)."""
+    object_id = cluster_detections(edge_scores, result.view, method, edge_thr)
+    positions = torch.as_tensor(np.column_stack([result.east, result.north]))
+    return replace(result, object_id=object_id, edge_scores=edge_scores,
+                   **_object_summary(result.view, result.scores, object_id, positions, origin))
 
 
 def _scene_result(model: GeoGraphModel, batch: SceneBatch, scene: int, views: list[int],

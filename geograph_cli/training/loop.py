@@ -54,7 +54,7 @@ LOG_CSV = "log.csv"
 class TrainConfig:
     """How to train; saved in every checkpoint beside the model config."""
 
-    stage: str = "all"  # 'detector' or 'all'
+    stage: str = "all"  # 'detector', 'all' or 'association' (training.tasks.TRAIN_STAGES)
     epochs: int = 10
     max_steps: int | None = None  # stop after this many optimiser steps in all
     time_budget_s: float | None = None  # stop after this much wall time (the demo)

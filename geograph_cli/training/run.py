@@ -31,7 +31,13 @@ from geograph_cli.runtime import (
 )
 from geograph_cli.training.loop import TrainConfig, Trainer, TrainResult, seed_everything
 from geograph_cli.training.samples import AugmentConfig, SceneDataset
-from geograph_cli.training.tasks import DetectorTask, GeoGraphTask, build_task
+from geograph_cli.training.tasks import (
+    ASSOCIATION_STAGE,
+    AssociationTask,
+    DetectorTask,
+    GeoGraphTask,
+    build_task,
+)
 
 if TYPE_CHECKING:
     from geograph_cli.data.index import PreparedDataset
@@ -51,7 +57,7 @@ class TrainJob:
     train: TrainConfig
     device: str = "auto"
     weights: str | None = None  # backbone weights file (None: the packaged ones)
-    init_detector: Path | None = None  # a detector-stage run to start stage 'all' from
+    init_detector: Path | None = None  # a detector-stage run for stage 'all' / 'association'
     resume: bool = False  # continue OUT/last.pt with its own configs
     max_pixels: int | None = DEFAULT_MAX_PIXELS  # larger images are skipped and counted
 
@@ -105,12 +111,21 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             cfg = replace(saved, epochs=cfg.epochs, max_steps=cfg.max_steps,
                           time_budget_s=cfg.time_budget_s, workers=cfg.workers)
             task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes,
-                              load_weights=False, seed=saved.seed)
+                              load_weights=False, seed=saved.seed, stage=saved.stage,
+                              cache_outputs=not saved.augment.any())
             det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
         elif cfg.stage == "detector":
             task = DetectorTask(det_cfg, classes, job.weights)
         else:
-            task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed)
+            if cfg.stage == ASSOCIATION_STAGE and job.init_detector is None:
+                raise RunError("stage 'association' trains on a frozen detector: give "
+                               "--init-detector RUN (a `geograph train --stage detector` run)")
+            if cfg.stage == ASSOCIATION_STAGE:
+                # Unaugmented images give the same detector output every epoch: keep it.
+                task = AssociationTask(job.model, classes, job.weights, seed=cfg.seed,
+                                       cache_outputs=not cfg.augment.any())
+            else:
+                task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed)
             if job.init_detector is not None:
                 source = resolve_checkpoint(job.init_detector)
                 task.init_detector(load_checkpoint(source), str(source))

@@ -42,6 +42,10 @@ class AugmentConfig:
     def off(cls) -> AugmentConfig:
         return cls(roll=False, brightness=0.0, contrast=0.0, saturation=0.0)
 
+    def any(self) -> bool:
+        """Whether any augmentation is on (an image then gives a different input each time)."""
+        return self.roll or bool(self.brightness or self.contrast or self.saturation)
+
 
 @dataclass
 class ViewSample:

@@ -1,4 +1,4 @@
-"""The two training stages: the detector alone, and GeoGraph end to end.
+"""The training stages: the detector alone, GeoGraph end to end, and the association alone.
 
 Each is a TrainTask for training.loop.Trainer: it owns its model, a loss module whose
 forward(batch) returns named losses (the module DistributedDataParallel wraps), and its
@@ -23,6 +23,7 @@ from geograph_cli.model.config import DetectorConfig
 from geograph_cli.model.detector import (
     DetectionDecoder,
     DetectionLoss,
+    DetectorOutput,
     EfficientDetNet,
     load_backbone_weights,
 )
@@ -31,10 +32,17 @@ from geograph_cli.model.geograph import (
     GeoGraphModel,
     geograph_losses,
     infer_scenes,
+    recluster_scene,
     scene_views,
 )
+from geograph_cli.training.calibration import PlattFit, calibrated_config, fit_scene_edges
 
 log = logging.getLogger(__name__)
+
+ASSOCIATION_STAGE = "association"
+# What `geograph train --stage` accepts: the detector alone, everything end to end, or the
+# association (GNN, edge head, geo net) on a frozen detector from --init-detector.
+TRAIN_STAGES = ("all", "detector", ASSOCIATION_STAGE)
 
 
 
@@ -138,25 +146,112 @@ class GeoGraphTask(_Task):
                            "(preset, image size or classes)")
         self._model.detector.load_state_dict(ckpt.model_state)
 
+    def set_config(self, config: GeoGraphConfig) -> None:
+        """A new config for the same weights (e.g. a new edge calibration)."""
+        self.config = config
+        self._model.config = config
+
     def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
-        evaluator = SceneEvaluator(self.config.detector.num_classes, self.classes,
-                                   self.config.edge_threshold)
+        """Detection mAP over the whole score range, as the paper reports it; then the edge
+        calibration refitted on these scenes (training.calibration) and re-ID, clustering
+        and geo error at the inference settings a map is made with, under it."""
         decoder = DetectionDecoder(self.config.detector)
+        det_evaluator = SceneEvaluator(self.config.detector.num_classes, self.classes)
+        scenes: list[tuple[SceneBatch, list[Any]]] = []
         for batch in batches:
             batch = batch.to(device)
-            # Detection mAP over the whole score range, as the paper reports it; re-ID
-            # and geo error at the inference settings a map is made with; one forward.
-            output = self._model.detector(batch.images)
-            add_detections(evaluator, batch, decoder(output))
-            results = infer_scenes(self._model, batch, output=output)
+            output = self._model.detector(batch.images)  # one forward for both
+            add_detections(det_evaluator, batch, decoder(output))
+            scenes.append((batch.without_images(), infer_scenes(self._model, batch,
+                                                                output=output)))
+        fit = fit_scene_edges(self._association(scenes).edges)
+        self.set_config(calibrated_config(self.config, fit))
+        scenes = [(batch, [self._recalibrated(batch, r, fit) for r in results])
+                  for batch, results in scenes]
+        metrics = det_evaluator.summary()
+        association = self._association(scenes).summary()
+        metrics.update({k: v for k, v in association.items() if not k.startswith("det_")})
+        metrics["edge_logit_scale"] = self.config.edge_logit_scale
+        metrics["edge_logit_bias"] = self.config.edge_logit_bias
+        metrics["det_cluster_mean"] = float(
+            np.nansum([metrics["det_map"], metrics["cluster_f1"]])) / 2
+        return metrics
+
+    def _association(self, scenes: list[tuple[SceneBatch, list[Any]]]) -> SceneEvaluator:
+        evaluator = SceneEvaluator(self.config.detector.num_classes, self.classes,
+                                   self.config.edge_threshold)
+        for batch, results in scenes:
             for views, r in zip(scene_views(batch), results, strict=True):
                 evaluator.add_association(batch, r.scene, views, r.view, r.boxes, r.scores,
                                           r.edge_scores, r.object_id, r.object_lat,
                                           r.object_lon)
-        metrics = evaluator.summary()
-        metrics["det_cluster_mean"] = float(
-            np.nansum([metrics["det_map"], metrics["cluster_f1"]])) / 2
-        return metrics
+        return evaluator
+
+    def _recalibrated(self, batch: SceneBatch, result: Any, fit: PlattFit) -> Any:
+        origin = tuple(float(v) for v in batch.scene_origin[result.scene].tolist())
+        return recluster_scene(result, fit.apply(result.edge_scores), origin,  # type: ignore[arg-type]
+                               self.config.edge_threshold, self.config.cluster)
+
+
+class _AssociationLossModule(nn.Module):
+    """The association losses on a frozen detector. With cache_outputs (only when the
+    training images are not augmented, so an image always gives the same input), the
+    detector's output for each image is kept after its first forward: later epochs run
+    the GNN and geo net alone (about 0.7 MB a view at 512x256, in memory)."""
+
+    def __init__(self, model: GeoGraphModel, seed: int, cache_outputs: bool = False) -> None:
+        super().__init__()
+        self.model = model
+        self.generator = torch.Generator().manual_seed(seed)
+        self.cache: dict[str, DetectorOutput] | None = {} if cache_outputs else None
+
+    def detector_output(self, batch: SceneBatch) -> DetectorOutput:
+        # The Trainer puts the whole model in train mode each epoch; the frozen detector
+        # must keep its BatchNorm statistics and run without drop-path.
+        self.model.detector.eval()
+        if self.cache is None:
+            with torch.no_grad():
+                return self.model.detector(batch.images)
+        missing = [i for i, name in enumerate(batch.image_ids) if name not in self.cache]
+        if missing:
+            with torch.no_grad():
+                out = self.model.detector(batch.images[missing])
+            for row, i in enumerate(missing):
+                self.cache[batch.image_ids[i]] = DetectorOutput(
+                    [f[row] for f in out.features], out.cls_logits[row], out.box_deltas[row])
+        views = [self.cache[name] for name in batch.image_ids]
+        return DetectorOutput(
+            [torch.stack([v.features[level] for v in views])
+             for level in range(len(views[0].features))],
+            torch.stack([v.cls_logits for v in views]),
+            torch.stack([v.box_deltas for v in views]))
+
+    def forward(self, batch: SceneBatch) -> dict[str, torch.Tensor]:
+        losses = geograph_losses(self.model, batch, self.generator,
+                                 output=self.detector_output(batch))
+        cfg = self.model.config
+        total = cfg.reid_weight * losses["reid"] + cfg.geo_weight * losses["geo"]
+        return {"reid": losses["reid"], "geo": losses["geo"], "total": total}
+
+
+class AssociationTask(GeoGraphTask):
+    """Stage 'association': the GNN, edge head and geo net on a frozen, trained detector.
+
+    The detector (from --init-detector) runs forward only, in eval mode, so a step costs
+    a fraction of an end-to-end one and the detector keeps what it learnt; validated like
+    stage 'all', the best checkpoint maximises the clustering's pairwise F1 (the detector,
+    and so detection mAP, does not change).
+    """
+
+    best_metric = "cluster_f1"
+
+    def __init__(self, config: GeoGraphConfig, classes: list[str], weights: str | None = None,
+                 load_weights: bool = True, seed: int = 0, cache_outputs: bool = False
+                 ) -> None:
+        super().__init__(config, classes, weights, load_weights, seed)
+        for p in self._model.detector.parameters():
+            p.requires_grad_(False)
+        self._loss = _AssociationLossModule(self._model, seed, cache_outputs)
 
 
 def add_detections(evaluator: SceneEvaluator, batch: SceneBatch, detections: list[Any]
@@ -172,13 +267,16 @@ def add_detections(evaluator: SceneEvaluator, batch: SceneBatch, detections: lis
 
 
 def build_task(kind: str, model_config: dict[str, Any], classes: list[str],
-               weights: str | None = None, load_weights: bool = True, seed: int = 0
-               ) -> DetectorTask | GeoGraphTask:
-    """A task from a checkpoint's model kind and config dict."""
+               weights: str | None = None, load_weights: bool = True, seed: int = 0,
+               stage: str = "all", cache_outputs: bool = False) -> DetectorTask | GeoGraphTask:
+    """A task from a checkpoint's model kind and config dict (and its training stage;
+    cache_outputs: AssociationTask's, for unaugmented training)."""
     if kind == DETECTOR_KIND:
         return DetectorTask(DetectorConfig.from_dict(model_config), classes, weights,
                             load_weights)
     if kind == GEOGRAPH_KIND:
-        return GeoGraphTask(GeoGraphConfig.from_dict(model_config), classes, weights,
-                            load_weights, seed)
+        config = GeoGraphConfig.from_dict(model_config)
+        if stage == ASSOCIATION_STAGE:
+            return AssociationTask(config, classes, weights, load_weights, seed, cache_outputs)
+        return GeoGraphTask(config, classes, weights, load_weights, seed)
     raise RunError(f"unknown model kind {kind!r} in checkpoint")

@@ -19,7 +19,8 @@ if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --h
     from geograph_cli.model.config import DetectorConfig
 
 PRESET_NAMES = "cpu, d0 ... d7"
-STAGES = ("all", "detector")
+# training.tasks.TRAIN_STAGES, repeated so that --help does not import torch (a test checks).
+STAGES = ("all", "detector", "association")
 # What a run folder holds: --overwrite removes a non-empty --out only if it has one of them.
 RUN_MARKERS = ("config.json", "last.pt", "best.pt", "log.jsonl", "log.csv")
 
@@ -51,7 +52,9 @@ def detector_config(preset: str, classes: list[str], image_size: str | None,
 def train(
     data: Path = typer.Option(..., "--data", help="Prepared folder (geograph prepare)."),
     out: Path = typer.Option(..., "--out", help="Run folder for checkpoints and logs."),
-    stage: str = typer.Option("all", "--stage", help="'all' (end to end) or 'detector'."),
+    stage: str = typer.Option("all", "--stage",
+                              help="'all' (end to end), 'detector' (alone) or 'association' "
+                                   "(GNN + geo net on the frozen detector of --init-detector)."),
     preset: str = typer.Option("cpu", "--preset", help=f"Detector preset: {PRESET_NAMES}."),
     image_size: str = typer.Option(None, "--image-size",
                                    help="Model input WIDTHxHEIGHT, multiples of 128 "
@@ -81,7 +84,8 @@ def train(
     weights: Path = typer.Option(None, "--weights",
                                  help="Backbone weights file (lukemelas or timm naming)."),
     init_detector: Path = typer.Option(None, "--init-detector",
-                                       help="Start from a detector-stage run (folder or .pt)."),
+                                       help="Start from a detector-stage run (folder or .pt); "
+                                            "required by --stage association."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn augmentation off."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out with its own settings "
@@ -115,6 +119,9 @@ def train(
                         ("--views", max_views)):
         if value is not None:
             positive(name, value)
+    if stage == "association" and init_detector is None and not resume:
+        raise UsageError("--stage association trains on a frozen detector: give --init-detector "
+                         "RUN (a --stage detector run)")
     if resume and init_detector:
         raise UsageError("--resume and --init-detector cannot be combined")
     if resume and not (out / LAST_NAME).is_file():
