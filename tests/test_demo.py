@@ -10,7 +10,7 @@ import pytest
 
 from geograph_cli.model.checkpoint import load_checkpoint, resolve_checkpoint
 
-TINY_DEMO = ["--cameras", "16", "--image-size", "256x128", "--max-steps", "2",
+TINY_DEMO = ["--train", "--cameras", "16", "--image-size", "256x128", "--max-steps", "2",
              "--minutes", "1", "--tiny", "--seed", "3"]
 
 
@@ -59,12 +59,38 @@ def test_demo_refuses_a_busy_folder_and_bad_options(cli, tmp_path) -> None:
     res = cli("demo", "--out", busy, *TINY_DEMO)
     assert res.code == 2 and "--overwrite" in res.stderr
     assert (busy / "keep.txt").read_text() == "mine"
-    for args, message in ((["--cameras", "4"], "--cameras"), (["--minutes", "0"], "--minutes"),
-                          (["--image-size", "300x100"], "--image-size")):
+    for args, message in ((["--cameras", "4"], "--cameras"),
+                          (["--train", "--minutes", "0"], "--minutes"),
+                          (["--train", "--image-size", "300x100"], "--image-size"),
+                          (["--minutes", "3"], "only apply with --train"),
+                          (["--tiny"], "only apply with --train"),
+                          (["--train", "--model", tmp_path], "cannot be combined"),
+                          (["--model", tmp_path / "none.pt"], "does not exist")):
         res = cli("demo", "--out", tmp_path / "new", *args)
         assert res.code == 2 and message in res.stderr, res.stderr
         assert len(res.stderr.strip().splitlines()) == 1
         assert not (tmp_path / "new").exists()
+
+
+def test_demo_with_a_given_model_maps_a_fresh_city_beside_the_geometry_map(cli, tmp_path
+                                                                          ) -> None:
+    from map_fixtures import save_tiny_checkpoint, tiny_model
+
+    model = tmp_path / "tiny.pt"
+    save_tiny_checkpoint(model, tiny_model(), ["tree"])
+    out = tmp_path / "demo"
+    res = cli("demo", "--out", out, "--model", model, "--cameras", "12", "--seed", "5")
+    assert res.code == 0, res.stderr
+    assert "training on" not in res.stderr  # nothing is trained
+    for text in ("GeoGraph vs geometry only", "group F1", "F1@4 m", "map_geometry.gpkg"):
+        assert text in res.stdout, text
+    payload = json.loads((out / "eval.json").read_text())
+    assert set(payload["maps"]) == {"ours", "geometry"}
+    assert payload["model_used"] == str(model)
+    assert payload["train"] == {}
+    for name in ("map.gpkg", "map_geometry.gpkg"):
+        assert "objects" in set(pyogrio.list_layers(out / name)[:, 0])
+    assert not (out / "run").exists()
 
 
 def test_batchnorm_recalibration_averages_the_scenes() -> None:
