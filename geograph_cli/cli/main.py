@@ -11,25 +11,38 @@ import importlib
 import pkgutil
 import sys
 from collections.abc import Sequence
+from typing import Any
 
 import typer
 from typer.exceptions import TyperException
 
 from geograph_cli import __version__
-from geograph_cli.cli import commands
+from geograph_cli.cli import commands, console
+from geograph_cli.cli.options import GeoCommand, GeoGroup
 from geograph_cli.errors import GeoGraphError
 
 # The order commands are listed in `geograph --help`: the order of the workflow.
 WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "triangulate", "demo")
 
-app = typer.Typer(
+
+
+class _App(typer.Typer):
+    """typer.Typer whose commands are GeoCommands (cli.options: -q/-v, honest help)."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Any:
+        kwargs.setdefault("cls", GeoCommand)
+        return super().command(*args, **kwargs)
+
+
+app = _App(
     name="geograph",
+    cls=GeoGroup,
     help=(
         "Map urban objects (trees, signs, poles) from street-level images with coarse poses.\n\n"
         "Example: geograph synth world/ --cameras 40 --seed 7"
     ),
     no_args_is_help=True,
-    add_completion=False,
+    add_completion=True,
     pretty_exceptions_enable=False,
     rich_markup_mode="rich",
     context_settings={"help_option_names": ["-h", "--help"]},
@@ -72,12 +85,15 @@ def run(argv: Sequence[str] | None = None) -> None:
     """Run the CLI and exit with its status; user errors become one line on stderr."""
     args = list(sys.argv[1:] if argv is None else argv)
     where = _command_path(args)
+    console.set_verbosity(console.NORMAL)  # -q / -v hold for one command (tests run many)
     try:
         result = app(args=args, prog_name="geograph", standalone_mode=False)
     except TyperException as exc:
         # Typer's own parse errors (exit code 2) and typer.BadParameter from a command.
         hint = f" (see '{where} --help')" if exc.exit_code == 2 else ""
-        print(f"{where}: error: {exc.format_message()}{hint}", file=sys.stderr)
+        # Typer words a refused Literal choice "Value error, 'x' is not one of ...".
+        message = exc.format_message().replace("Value error, ", "")
+        print(f"{where}: error: {message}{hint}", file=sys.stderr)
         sys.exit(exc.exit_code)
     except typer.Abort:
         print(f"{where}: interrupted", file=sys.stderr)

@@ -167,12 +167,31 @@ def _stored_path(image: Path, out: Path) -> str:
         return str(image)
 
 
+class PrepareProgress:
+    """What prepare_dataset reports as it goes; the defaults report nothing.
+
+    begin(stage, total): stage 'read', 'copy' (with copy=True; total images) or 'index'
+    starts (total None: size unknown); advance(count): count more items of it done;
+    end(stage, summary): it ended, summary its counts in words.
+    """
+
+    def begin(self, stage: str, total: int | None = None) -> None:
+        pass
+
+    def advance(self, count: int = 1) -> None:
+        pass
+
+    def end(self, stage: str, summary: str) -> None:
+        pass
+
+
 def _place_images(records: DatasetRecords, src: Path, staging: Path, out: Path,
-                  copy: bool) -> None:
+                  copy: bool, progress: PrepareProgress | None = None) -> None:
     """Copy images into staging/images/ (with --copy) and set the paths the index stores.
 
-    A reader's relative image path is taken relative to src.
+    A reader's relative image path is taken relative to src; progress hears each copy.
     """
+    progress = progress or PrepareProgress()
     cameras = []
     images_dir = (staging / "images").resolve()
     for cam in records.cameras:
@@ -192,6 +211,7 @@ def _place_images(records: DatasetRecords, src: Path, staging: Path, out: Path,
                                 path=image) from exc
             apply_umask(target, directory=False)
             cameras.append(replace(cam, image_path=rel.as_posix()))
+            progress.advance(1)
         else:
             cameras.append(replace(cam, image_path=_stored_path(image.resolve(), out)))
     records.cameras = cameras
@@ -250,13 +270,16 @@ def recover_interrupted_swap(out: Path) -> str | None:
 
 def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = False,
                     copy: bool = False, overwrite: bool = False,
-                    limits: ReadLimits | None = None) -> PrepareSummary:
+                    limits: ReadLimits | None = None,
+                    progress: PrepareProgress | None = None) -> PrepareSummary:
     """Read src (format fmt or auto-detected) and write the prepared folder out.
 
     strict: the first bad item raises DataError (nothing is written); copy: images are
     copied into out/images/ instead of referenced; overwrite: replace a non-empty out
-    that is a prepared dataset; limits: the readers' pixel cap and path policy.
+    that is a prepared dataset; limits: the readers' pixel cap and path policy; progress
+    hears the stages read, copy (with copy) and index.
     """
+    progress = progress or PrepareProgress()
     src, out = Path(src).resolve(), Path(out).resolve()
     if fmt not in FORMATS:
         raise UsageError(f"--format must be one of {', '.join(FORMATS)} (got {fmt!r})")
@@ -267,7 +290,10 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
         # The folder reader walks src recursively: it would read DATA's own copies next time.
         raise UsageError(f"--out {out} lies inside SRC {src}; with --format folder choose a "
                          "folder outside it")
+    progress.begin("read")
     records = read_source(src, fmt, strict=strict, limits=limits)
+    progress.end("read", f"{len(records.cameras)} image(s), {len(records.annotations)} "
+                         f"annotation(s) ({fmt}), {len(records.skipped)} skipped")
     if recovered:
         records.notes.insert(0, recovered)
     if not records.cameras:
@@ -282,11 +308,17 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
     staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
     try:
         apply_umask(staging, directory=True)  # mkdtemp makes it 0700; DATA gets the umask
-        _place_images(records, src, staging, out, copy)
+        if copy:
+            progress.begin("copy", len(records.cameras))
+        _place_images(records, src, staging, out, copy, progress)
+        if copy:
+            progress.end("copy", f"{len(records.cameras)} image(s) to {out / 'images'}")
+        progress.begin("index")
         write_index(records, staging, classes,
                     extra_meta={"source_format": fmt, "source_path": str(src),
                                 "notes": "\n".join(records.notes)})
         _swap_into_place(staging, out)
+        progress.end("index", f"{out / INDEX_NAME}")
     finally:
         if staging.exists():
             shutil.rmtree(staging, ignore_errors=True)

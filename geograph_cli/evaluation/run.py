@@ -12,6 +12,7 @@ from collections.abc import Callable
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from geograph_cli.evaluation.scene import ModelEvaluation, evaluate_model, load_eval_model
 
@@ -29,19 +30,23 @@ class EvalRun:
     summaries: dict[str, dict[str, float] | str]
     classes: list[str]
     path: Path
+    device: Any = None  # the torch.device the models ran on
 
 
 def evaluate_run(model: Path, data: Path, split: str | None, views: int | None = None,
                  score_thr: float = 0.3, cluster: str | None = None, baselines: bool = False,
                  appearance_model: Path | None = None, scenes_per_batch: int = 2,
                  edge_thr: float | None = None, progress: ProgressFor | None = None,
-                 warn: Callable[[str], None] = print) -> EvalRun:
-    """See the module notes; progress(label) is a context giving update(done, total)."""
+                 warn: Callable[[str], None] = print, device: str = "cpu") -> EvalRun:
+    """See the module notes; progress(label) is a context giving update(done, total);
+    device: a --device value (runtime.pick_device), where the models run."""
     from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.runtime import pick_device
 
     progress_for = progress or (lambda label: nullcontext(None))
+    dev = pick_device(device)
     dataset = PreparedDataset.open(data)
-    loaded = load_eval_model(model)
+    loaded = load_eval_model(model, dev)
     common = {"split": split, "views": views, "score_thr": score_thr, "cluster": cluster,
               "scenes_per_batch": scenes_per_batch, "edge_thr": edge_thr}
     with progress_for("eval") as update:
@@ -54,7 +59,7 @@ def evaluate_run(model: Path, data: Path, split: str | None, views: int | None =
         if appearance_model is None:
             summaries["appearance"] = NOT_GIVEN
         else:
-            other = load_eval_model(appearance_model)
+            other = load_eval_model(appearance_model, dev)
             if other.config.metadata != "none":
                 warn(f"{appearance_model}: trained with --metadata {other.config.metadata}, "
                      "so its row uses camera metadata too (train with --metadata none)")
@@ -64,4 +69,4 @@ def evaluate_run(model: Path, data: Path, split: str | None, views: int | None =
             runs["appearance"] = app
             summaries["appearance"] = app.evaluators["appearance"].summary()
     summaries["ours"] = ours.evaluators["ours"].summary()
-    return EvalRun(runs, summaries, loaded.classes, loaded.path)
+    return EvalRun(runs, summaries, loaded.classes, loaded.path, dev)

@@ -29,6 +29,8 @@ from geograph_cli.metrics.reid import SceneEdges, edge_prf, reid_metrics, scene_
 from geograph_cli.model.batch import SceneBatch
 
 if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model is evaluated
+    import torch
+
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.data.records import SceneRecord
     from geograph_cli.model.loading import LoadedModel
@@ -190,13 +192,13 @@ class SceneEvaluator:
 # --- a model on a split (geograph eval --model) -----------------------------------------
 
 
-def load_eval_model(run: Path) -> LoadedModel:
-    """A run folder or checkpoint -> its GeoGraph model on the CPU (model.loading);
-    RunError for a detector-only run."""
+def load_eval_model(run: Path, device: torch.device | None = None) -> LoadedModel:
+    """A run folder or checkpoint -> its GeoGraph model on device (default the CPU;
+    model.loading); RunError for a detector-only run."""
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
 
-    return load_model(run, require=GEOGRAPH_KIND,
+    return load_model(run, device, require=GEOGRAPH_KIND,
                       refusal="a {kind!r} run cannot re-identify or localise; evaluate a run "
                               "trained with --stage all")
 

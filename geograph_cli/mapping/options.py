@@ -33,7 +33,8 @@ class MapOptions:
 
     Input: split (only its images / scenes), limit (the first N images by id), radius_m
     and views (regroup the scenes; defaults 30 m and 4 views for a photo folder).
-    Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model).
+    Model: device ('auto' | 'cpu' | 'cuda' | 'cuda:N' | 'mps', runtime.pick_device), amp
+    (mixed precision on CUDA, runtime.amp_dtype), all_cores (every CPU core for the model).
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
     and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
@@ -84,6 +85,7 @@ class MapOptions:
     radius_m: float | None = None
     views: int | None = None
     device: str = "auto"
+    amp: bool = False
     all_cores: bool = True
     all_layers: bool = False
     viz: Path | None = None

@@ -93,15 +93,17 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
             detect: Callable[[Sequence[int]], Any], scorer_for: Callable[..., EdgeScorer],
             localise: Callable[..., DetectionPlaces], store: PartialStore,
             options: MapOptions, feature_dim: int, stats: MapStats | None = None,
-            issue: Issue | None = None) -> MapResult:
+            issue: Issue | None = None, progress: MapProgress | None = None) -> MapResult:
     """Stages A, B and C over a run's images and scenes, with partial results in store.
 
     detect(indices) -> DetectChunks (Stage A); scorer_for(table, frame) -> EdgeScorer and
     localise(table, frame) -> DetectionPlaces (Stage B); both are injectable so the stages
-    can be driven by a model or, in tests, by ground truth.
+    can be driven by a model or, in tests, by ground truth. progress hears the end of
+    detect and the stages after it (MapProgress.begin / end).
     """
     stats = stats or MapStats()
     issue = issue or (lambda message: None)
+    progress = progress or MapProgress()
     options = options.for_model()  # edge_thr / cluster left None: GeoGraphConfig's defaults
     frame = map_frame(images)
     table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
@@ -112,6 +114,8 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.detections = len(table)
     if len(table) == 0 and stats.mapped_images:
         issue("no detections in any image (try a lower --score-thr)")
+    progress.end("detect", f"{stats.mapped_images} image(s), {stats.detections} detection(s)")
+    progress.begin("associate")
 
     t0 = time.perf_counter()
     scenes_ok = [[i for i in s if ok[i]] for s in scenes]
@@ -143,6 +147,7 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     for message in store.take_dropped():
         issue(message)
     stats.add_time("associate", t1 - t0)
+    progress.end("associate", f"{len(table)} detection(s) -> {len(fused.east)} object(s)")
     if stats.capped:
         issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
               f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
@@ -151,14 +156,21 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     if options.refine and len(fused.east):
         t2 = time.perf_counter()
         stats.add_time("merge", t2 - t1)
+        progress.begin("refine")
         labels, fused, places, shifts = refine_stage(labels, fused, table, places, images,
                                                      options, stats, issue)
         t1 = time.perf_counter()
         stats.add_time("refine", t1 - t2)
+        progress.end("refine", f"cameras moved {stats.camera_shift_m:.2f} m on average, "
+                               f"{stats.refine_outliers} outlier detection(s)")
+    progress.begin("merge")
+    before = len(fused.east)
     labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options,
                                    None if shifts is None else shifts[0])
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
+    progress.end("merge", f"{stats.objects} object(s) ({before - stats.objects} seen in fewer "
+                          f"than {options.min_views} image(s) dropped)")
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
     return MapResult(images, ok, table, places, labels, fused, frame, classes, stats,
                      *(shifts or (None, None)))
@@ -245,10 +257,19 @@ def check_classes(wanted: Sequence[str] | None, classes: Sequence[str]) -> list[
 class MapProgress:
     """What a map run reports as it goes; the defaults report nothing.
 
-    start(total, done): the detector is about to run on total images, done of them already
-    (a resumed run); advance(count): count more images detected; issue(message): one
-    problem (a skipped image, a scene of one view); note(message): information.
+    begin(stage, total) / end(stage, summary): a stage ('read', 'associate', 'refine',
+    'merge', 'write'; total None: size unknown) starts / ends, summary its counts in
+    words; start(total, done): the detect stage begins on total images, done of them
+    already (a resumed run), advance(count): count more images detected, end('detect', ...)
+    closes it; issue(message): one problem (a skipped image, a scene of one view);
+    note(message): information.
     """
+
+    def begin(self, stage: str, total: int | None = None) -> None:
+        pass
+
+    def end(self, stage: str, summary: str) -> None:
+        pass
 
     def start(self, total: int, done: int) -> None:
         pass
@@ -292,10 +313,20 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     from geograph_cli.mapping.viz import write_map_viz
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
-    from geograph_cli.runtime import DistributedContext, pick_device, set_cpu_threads
+    from geograph_cli.runtime import (
+        DistributedContext,
+        amp_dtype,
+        amp_note,
+        autocast,
+        pick_device,
+        set_cpu_threads,
+    )
 
     progress = progress or MapProgress()
     dev = pick_device(options.device, DistributedContext())
+    amp = amp_dtype(dev, options.amp)
+    if amp_note(dev, options.amp):
+        progress.note(f"note: {amp_note(dev, options.amp)}")
     # Checkpoint problems stop here, before any work.
     loaded = load_model(model, dev, require=GEOGRAPH_KIND,
                         refusal="a {kind!r}-only checkpoint; map needs a model trained end "
@@ -308,6 +339,7 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
 
     stats = MapStats()
     t0 = time.perf_counter()
+    progress.begin("read")
     inputs = read_map_input(src, options.split, options.limit, options.radius_m, options.views,
                             max_pixels=options.max_pixels)
     for note in inputs.notes:
@@ -319,6 +351,8 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     require_images(inputs, src)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     stats.add_time("read", time.perf_counter() - t0)
+    progress.end("read", f"{len(images)} image(s) in {len(inputs.scenes)} scene(s), "
+                         f"{len(inputs.skipped)} skipped")
 
     store = PartialStore(partial_dir(out))
     store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
@@ -331,17 +365,19 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
                              options.chunk_images, on_progress=progress.advance,
                              timer=stats.add_time, max_pixels=options.max_pixels)
 
-    result = run_map(
-        images, inputs.scenes, loaded.classes, detect,
-        lambda table, frame: ModelEdgeScorer(net, images, table, frame),
-        lambda table, frame: localise_detections(net, images, table, frame),
-        store, options, cfg.detector.fpn_channels, stats, progress.issue)
+    with autocast(dev, amp):  # the model's forwards in mixed precision (--amp on CUDA)
+        result = run_map(
+            images, inputs.scenes, loaded.classes, detect,
+            lambda table, frame: ModelEdgeScorer(net, images, table, frame),
+            lambda table, frame: localise_detections(net, images, table, frame),
+            store, options, cfg.detector.fpn_channels, stats, progress.issue, progress)
     for message in single_view_messages(
             [[i for i in s if result.ok_image[i]] for s in inputs.scenes], inputs.scene_names,
             images):
         progress.issue(message)
 
     t1 = time.perf_counter()
+    progress.begin("write")
     written = write_layers(out, map_layers(result),
                            overwrite=options.overwrite or options.resume,
                            all_layers=options.all_layers)
@@ -350,5 +386,6 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
         viz_count = write_map_viz(result, inputs.scenes, inputs.scene_names, options.viz,
                                   progress.issue)
     stats.add_time("write", time.perf_counter() - t1)
+    progress.end("write", f"{stats.objects} object(s) to {', '.join(str(p) for p in written)}")
     store.remove()
     return MapRun(result, written, viz_count, stats)

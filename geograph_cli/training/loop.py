@@ -36,7 +36,7 @@ from geograph_cli.model.checkpoint import (
     load_checkpoint,
     save_checkpoint,
 )
-from geograph_cli.runtime import DistributedContext
+from geograph_cli.runtime import DistributedContext, autocast
 from geograph_cli.training.samples import (
     AugmentConfig,
     CollatedBatch,
@@ -242,7 +242,11 @@ class TrainResult:
     skipped_images: dict[str, int] = field(default_factory=dict)  # reason -> distinct images
 
 
+# progress(total, description) -> a bar with update(losses: dict) once per step and
+# close(metrics: dict | None = None) at the end; made for every epoch ('epoch N') and every
+# validation ('validate N', closed with the VALIDATION_SHOWN metrics).
 ProgressFactory = Callable[[int, str], Any]
+VALIDATION_SHOWN = ("det_map", "cluster_f1", "geo_mae_m", "det_cluster_mean")
 
 
 class Trainer:
@@ -251,7 +255,7 @@ class Trainer:
     def __init__(self, task: TrainTask, cfg: TrainConfig, train_set: SceneDataset,
                  val_set: SceneDataset | None, run_dir: Path, device: torch.device,
                  ctx: DistributedContext | None = None, progress: ProgressFactory | None = None,
-                 extra: dict[str, Any] | None = None) -> None:
+                 extra: dict[str, Any] | None = None, amp: torch.dtype | None = None) -> None:
         self.task = task
         self.cfg = cfg
         self.train_set = train_set
@@ -262,6 +266,10 @@ class Trainer:
         self.ctx = ctx or DistributedContext()
         self.progress = progress
         self.extra = extra or {}
+        # Mixed precision (runtime.amp_dtype: CUDA only); float16 needs its loss scaled so
+        # small gradients do not underflow, bfloat16 has float32's range and does not.
+        self.amp = amp
+        self.scaler = (torch.amp.GradScaler(device.type) if amp == torch.float16 else None)
         self.model = task.model.to(device)
         self.loss_module = task.loss_module().to(device)
         if self.ctx.world_size > 1:
@@ -353,15 +361,24 @@ class Trainer:
         for batch in self._batches(loader):
             if not self._budget_left(started):
                 break
-            losses = self.loss_module(batch.to(self.device))
+            with autocast(self.device, self.amp):
+                losses = self.loss_module(batch.to(self.device))
             total = losses["total"]
             if not torch.isfinite(total):
                 raise RunError(f"training diverged at step {self.step}: loss is {total.item()}")
             self.optimizer.zero_grad(set_to_none=True)
-            total.backward()
+            if self.scaler is not None:
+                self.scaler.scale(total).backward()
+                self.scaler.unscale_(self.optimizer)  # clip the true gradients
+            else:
+                total.backward()
             if self.cfg.grad_clip:
                 nn.utils.clip_grad_norm_(self.model.parameters(), self.cfg.grad_clip)
-            self.optimizer.step()
+            if self.scaler is not None:
+                self.scaler.step(self.optimizer)
+                self.scaler.update()
+            else:
+                self.optimizer.step()
             self.step += 1
             count += 1
             for k, v in losses.items():
@@ -377,8 +394,18 @@ class Trainer:
             return {}
         self.model.eval()
         loader = make_loader(self.val_set, self.cfg, DistributedContext(), shuffle=False, epoch=0)
+        bar = self.progress(len(loader), f"validate {self.epoch}") if self.progress else None
+
+        def counted(batches: Iterator[SceneBatch]) -> Iterator[SceneBatch]:
+            for batch in batches:
+                yield batch
+                if bar is not None:
+                    bar.update({})
+
         with torch.no_grad():
-            metrics = self.task.validate(self._batches(loader), self.device)
+            metrics = self.task.validate(counted(self._batches(loader)), self.device)
+        if bar is not None:
+            bar.close({k: v for k, v in metrics.items() if k in VALIDATION_SHOWN})
         return {f"val_{k}": v for k, v in metrics.items()}
 
     def fit(self) -> TrainResult:

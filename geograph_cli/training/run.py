@@ -25,6 +25,8 @@ from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint, resolve_ch
 from geograph_cli.model.geograph import GeoGraphConfig
 from geograph_cli.runtime import (
     DistributedContext,
+    amp_dtype,
+    amp_note,
     close_distributed,
     init_distributed,
     pick_device,
@@ -54,6 +56,7 @@ class TrainJob:
     init_detector: Path | None = None  # a detector-stage run to start stage 'all' from
     resume: bool = False  # continue OUT/last.pt with its own configs
     max_pixels: int | None = DEFAULT_MAX_PIXELS  # larger images are skipped and counted
+    amp: bool = False  # mixed precision on CUDA (runtime.amp_dtype); ignored elsewhere
 
 
 def scene_datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int],
@@ -91,6 +94,8 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
     init_distributed(ctx)
     try:
         dev = pick_device(job.device, ctx)
+        if amp_note(dev, job.amp):
+            note(f"note: {amp_note(dev, job.amp)}")
         task: DetectorTask | GeoGraphTask
         if job.resume:
             # The run's own configs rebuild its model; only the budgets may change.
@@ -119,7 +124,7 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                                             job.max_pixels)
         trainer = Trainer(task, cfg, train_set, val_set, job.out, dev, ctx,
                           progress=progress if ctx.is_main else None,
-                          extra={"classes": classes})
+                          extra={"classes": classes}, amp=amp_dtype(dev, job.amp))
         if job.resume:
             trainer.resume_from(job.out / LAST_NAME)
             note(f"resuming from epoch {trainer.epoch}, step {trainer.step}")

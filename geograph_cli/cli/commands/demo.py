@@ -29,12 +29,13 @@ def artefacts_table(paths: dict[str, Path], seconds: dict[str, float]) -> Table:
 
 
 def demo(
-    out: Path = typer.Option(Path("geograph-demo"), "--out", help="Folder for every artefact."),
+    out: Path = typer.Option(Path("geograph-demo"), "--out", "-o",
+                             help="Folder for every artefact."),
     minutes: float = typer.Option(None, "--minutes",
                                   help="Training wall time in minutes (default 7; the "
                                        "other stages add about 2 minutes on 2 CPU cores)."),
     cameras: int = typer.Option(None, "--cameras", help="Panoramas in the city (default 64)."),
-    image_size: str = typer.Option(None, "--image-size",
+    image_size: str = typer.Option(None, "--image-size", metavar="WIDTHxHEIGHT",
                                    help="Panorama and model input WIDTHxHEIGHT, multiples of "
                                         "128 (default: 512x256 panoramas, 256x128 model "
                                         "input)."),

@@ -9,9 +9,9 @@ import typer
 
 from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.figures import HAVERSINE_PLOTS, MODEL_PLOTS, haversine_plots, model_plots
+from geograph_cli.cli.options import Cluster, DeviceOption
 from geograph_cli.cli.tables import class_table, map_table, methods_table, print_table
 from geograph_cli.cli.validate import existing_path, output_file, positive
-from geograph_cli.clustering.scene import CLUSTER_METHODS
 from geograph_cli.errors import UsageError
 from geograph_cli.export.jsonfile import write_json
 
@@ -22,14 +22,18 @@ def eval_command(
                                         "score column, scored against --truth."),
     truth: Path = typer.Option(None, "--truth",
                                help="Prepared folder holding the true objects (default --data)."),
-    model: Path = typer.Option(None, "--model", help="Run folder or checkpoint to evaluate."),
+    model: Path = typer.Option(None, "--model",
+                               help="Run folder or checkpoint to evaluate (without --model "
+                                    "and --haversine: the newest runs/*/best.pt, as map)."),
     data: Path = typer.Option(None, "--data", help="Prepared folder to run --model on."),
-    split: str = typer.Option("test", "--split", help="Split to score ('all' for every image)."),
+    device: DeviceOption = "auto",
+    split: str = typer.Option("test", "--split", metavar="SPLIT",
+                              help="Split to score ('all' for every image)."),
     max_dist: float = typer.Option(4.0, "--max-dist",
                                    help="Match radius (metres) for the map's geo error."),
     views: int = typer.Option(None, "--views", help="Cut each scene to its first K views."),
-    cluster: str = typer.Option(None, "--cluster",
-                                help="Edge clustering: cannot_link or cc (default: the model's)."),
+    cluster: Cluster | None = typer.Option(None, "--cluster",
+                                           help="Edge clustering (default: the model's)."),
     score_thr: float = typer.Option(0.3, "--score-thr",
                                     help="Detection score kept for re-ID and geo error."),
     edge_thr: float = typer.Option(None, "--edge-thr",
@@ -46,8 +50,15 @@ def eval_command(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
 ) -> None:
     """Score a map (--haversine) and/or a model (--model) with the paper's metrics."""
+    if haversine is None and model is None and data is None:
+        raise UsageError("give --haversine PRED.gpkg --truth DATA (a map) and/or --data DATA "
+                         "(a model: --model RUN, default the newest run)")
     if haversine is None and model is None:
-        raise UsageError("give --haversine PRED.gpkg (a map) and/or --model RUN (a model)")
+        from geograph_cli.model.runs import default_model
+
+        choice = default_model()
+        info(choice.note)
+        model = choice.path
     if haversine is not None:
         existing_path("--haversine", haversine)
         truth = truth or data
@@ -68,8 +79,6 @@ def eval_command(
     positive("--scenes-per-batch", scenes_per_batch)
     if views is not None:
         positive("--views", views)
-    if cluster is not None and cluster not in CLUSTER_METHODS:
-        raise UsageError(f"--cluster must be one of {', '.join(CLUSTER_METHODS)} (got {cluster!r})")
     if not 0.0 <= score_thr < 1.0:
         raise UsageError(f"--score-thr must lie in [0, 1) (got {score_thr})")
     if edge_thr is not None and not 0.0 < edge_thr < 1.0:
@@ -102,11 +111,12 @@ def eval_command(
         from geograph_cli.evaluation.run import evaluate_run
 
         done = evaluate_run(model, data, split_name, views, score_thr, cluster, baselines,
-                            appearance_model, scenes_per_batch, edge_thr, count_bar, warn)
+                            appearance_model, scenes_per_batch, edge_thr, count_bar, warn,
+                            device)
         runs, summaries, classes = done.runs, done.summaries, done.classes
         first = runs["ours"]
         info(f"evaluated {done.path} on {first.n_scenes} scene(s), {first.n_views} view(s) "
-             f"of split {split_name or 'all'}")
+             f"of split {split_name or 'all'} on {done.device}")
         print_table(methods_table(summaries, views, f"{model} on split {split}"))
         ours = summaries["ours"]
         if isinstance(ours, dict):
@@ -127,5 +137,6 @@ def register(app: typer.Typer) -> None:
     app.command(
         "eval", help=eval_command.__doc__,
         epilog="Example: geograph eval --haversine trees.gpkg --truth data/ --split test  |  "
-               "geograph eval --model runs/r1 --data data/ --views 2 --baselines --plots figs/",
+               "geograph eval --data data/ --views 2 --baselines --plots figs/ (the newest "
+               "run; --model runs/r1 to choose)",
     )(eval_command)

@@ -34,7 +34,8 @@ def scene_table(added: list[SceneRecord], total: int) -> Table:
 
 
 def group(
-    data: Path = typer.Argument(..., help="Prepared folder (written by geograph prepare)."),
+    data: Path = typer.Argument(..., metavar="DATA",
+                                help="Prepared folder (written by geograph prepare)."),
     radius: float = typer.Option(30.0, "--radius", help="Neighbour radius in metres."),
     views: int = typer.Option(4, "--views", help="Images per scene, seed included."),
     max_heading_diff: float = typer.Option(

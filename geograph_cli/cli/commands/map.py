@@ -6,14 +6,21 @@ from pathlib import Path
 
 import typer
 
-from geograph_cli.cli.console import info, stdout, warn
-from geograph_cli.cli.progress import ImageBar
+from geograph_cli.cli.console import detail, info, stdout, warn
+from geograph_cli.cli.options import (
+    AmpOption,
+    Association,
+    Cluster,
+    DeviceOption,
+    EdgeAggregate,
+    EdgeSource,
+    ObjectScore,
+)
+from geograph_cli.cli.progress import Stages
 from geograph_cli.cli.tables import map_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
-from geograph_cli.clustering.scene import CLUSTER_METHODS
 from geograph_cli.errors import UsageError
 
-DEVICES = ("auto", "cpu", "cuda")
 MAX_REPEATED_WARNINGS = 20
 
 
@@ -36,21 +43,8 @@ class _Warnings:
                 warn(f"{count - MAX_REPEATED_WARNINGS} more like '{kind}'")
 
 
-def _validate_association(association: str, window_radius: float, edge_aggregate: str,
-                          tile_size: float, tile_margin: float | None, min_views: int,
-                          max_nodes: int, object_score: str) -> None:
-    from geograph_cli.mapping.options import ASSOCIATIONS, OBJECT_SCORES
-    from geograph_cli.mapping.windows import EDGE_AGGREGATIONS
-
-    if association not in ASSOCIATIONS:
-        raise UsageError(f"--association must be one of {', '.join(ASSOCIATIONS)} "
-                         f"(got {association!r})")
-    if edge_aggregate not in EDGE_AGGREGATIONS:
-        raise UsageError(f"--edge-aggregate must be one of {', '.join(EDGE_AGGREGATIONS)} "
-                         f"(got {edge_aggregate!r})")
-    if object_score not in OBJECT_SCORES:
-        raise UsageError(f"--object-score must be one of {', '.join(OBJECT_SCORES)} "
-                         f"(got {object_score!r})")
+def _validate_association(window_radius: float, tile_size: float, tile_margin: float | None,
+                          min_views: int, max_nodes: int) -> None:
     positive("--window-radius", window_radius)
     positive("--min-views", min_views)
     positive("--max-nodes", max_nodes)
@@ -62,7 +56,7 @@ def _validate_association(association: str, window_radius: float, edge_aggregate
 
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
-              limit: int | None, merge_radius: float, cluster: str | None, device: str) -> None:
+              limit: int | None, merge_radius: float) -> None:
     positive("--batch-size", batch_size)
     if workers < 0:
         raise UsageError(f"--workers must not be negative (got {workers})")
@@ -74,10 +68,6 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
             positive(name, value)
     if not merge_radius >= 0:
         raise UsageError(f"--merge-radius must not be negative (got {merge_radius})")
-    if cluster is not None and cluster not in CLUSTER_METHODS:
-        raise UsageError(f"--cluster must be one of {', '.join(CLUSTER_METHODS)} (got {cluster!r})")
-    if device not in DEVICES:
-        raise UsageError(f"--device must be one of {', '.join(DEVICES)} (got {device!r})")
     if out.suffix.lower() not in (".gpkg", ".geojson"):
         raise UsageError(f"--out {out}: unsupported map format {out.suffix or '(none)'} "
                          "(use .gpkg or .geojson)")
@@ -103,10 +93,15 @@ def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -
 
 
 def map_command(
-    src: Path = typer.Argument(..., help="Folder of posed JPEG/PNG images, or a prepared DATA."),
-    model: Path = typer.Option(..., "--model", help="Run folder (best.pt / last.pt) or a .pt."),
-    out: Path = typer.Option(Path("map.gpkg"), "--out", help="Map file: .gpkg or .geojson."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    src: Path = typer.Argument(..., metavar="SRC",
+                               help="Folder of posed JPEG/PNG images, or a prepared DATA."),
+    model: Path = typer.Option(None, "--model",
+                               help="Run folder (best.pt / last.pt) or a .pt (default: the "
+                                    "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt)."),
+    out: Path = typer.Option(Path("map.gpkg"), "--out", "-o",
+                             help="Map file: .gpkg or .geojson."),
+    device: DeviceOption = "auto",
+    amp: AmpOption = False,
     batch_size: int = typer.Option(4, "--batch-size", help="Images per detector batch."),
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
     score_thr: float = typer.Option(0.3, "--score-thr", help="Detection score threshold."),
@@ -117,24 +112,25 @@ def map_command(
     views: int = typer.Option(None, "--views",
                               help="Images per scene (default 4; for DATA: regroup)."),
     limit: int = typer.Option(None, "--limit", help="Map only the first N images (by id)."),
-    class_names: list[str] = typer.Option(None, "--class",
+    class_names: list[str] = typer.Option(None, "--class", metavar="NAME",
                                           help="Only this class (repeatable)."),
-    split: str = typer.Option(None, "--split", help="Only images / scenes of this split."),
+    split: str = typer.Option(None, "--split", metavar="SPLIT",
+                              help="Only images / scenes of this split."),
     merge_radius: float = typer.Option(1.5, "--merge-radius",
                                        help="Same-class objects closer than this (metres) "
                                             "are one."),
-    cluster: str = typer.Option(None, "--cluster",
-                                help="cannot_link or cc (default: the model's)."),
-    association: str = typer.Option(
+    cluster: Cluster | None = typer.Option(None, "--cluster",
+                                           help="Edge clustering (default: the model's)."),
+    association: Association = typer.Option(
         "windows", "--association",
         help="windows: every camera with its neighbours within --window-radius, one "
              "clustering over the whole map; scenes: each scene alone, then objects merged "
              "within --merge-radius."),
     window_radius: float = typer.Option(30.0, "--window-radius",
                                         help="Window radius in metres (windows)."),
-    edge_aggregate: str = typer.Option(
+    edge_aggregate: EdgeAggregate = typer.Option(
         "mean", "--edge-aggregate",
-        help="How a pair's scores from several windows combine: mean or max."),
+        help="How a pair's scores from several windows combine."),
     tile_size: float = typer.Option(
         0.0, "--tile-size", help="Associate tile by tile, squares of this side in metres "
                                  "(0: the map in one piece)."),
@@ -149,7 +145,7 @@ def map_command(
         0.6, "--nested-overlap",
         help="Drop a box this much inside a stronger box of its class and image "
              "(intersection over its area; 1 keeps all)."),
-    edges: str = typer.Option(
+    edges: EdgeSource = typer.Option(
         "mean", "--edges",
         help="Pair scores from gnn (the model), geometry (per-view positions alone), or "
              "their mean (default) or max."),
@@ -160,7 +156,7 @@ def map_command(
                                     help="GPS error of a camera, metres per axis (refine)."),
     heading_sigma: float = typer.Option(2.0, "--heading-sigma",
                                         help="Compass error of a camera, degrees (refine)."),
-    object_score: str = typer.Option(
+    object_score: ObjectScore = typer.Option(
         "evidence", "--object-score",
         help="evidence: detection score x views seen / expected x ray agreement; "
              "detections: the mean detection score."),
@@ -176,14 +172,8 @@ def map_command(
                                         "100,000,000 = 100 Mpx)."),
 ) -> None:
     """Detect, associate and localise objects in every scene, then merge them into one map."""
-    _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius,
-              cluster, device)
-    _validate_association(association, window_radius, edge_aggregate, tile_size, tile_margin,
-                          min_views, max_nodes, object_score)
-    from geograph_cli.mapping.associate import EDGE_SOURCES
-
-    if edges not in EDGE_SOURCES:
-        raise UsageError(f"--edges must be one of {', '.join(EDGE_SOURCES)} (got {edges!r})")
+    _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius)
+    _validate_association(window_radius, tile_size, tile_margin, min_views, max_nodes)
     if not 0.0 < nested_overlap <= 1.0:
         raise UsageError(f"--nested-overlap must lie in (0, 1] (got {nested_overlap})")
     positive("--gps-sigma", gps_sigma)
@@ -193,6 +183,13 @@ def map_command(
         raise UsageError(f"--max-pixels must be positive (got {max_pixels})")
     _check_targets(out, all_layers, overwrite, resume)
 
+    if model is None:
+        from geograph_cli.model.runs import default_model
+
+        choice = default_model()
+        info(choice.note)
+        model = choice.path
+
     from geograph_cli.mapping import options as map_options
     from geograph_cli.mapping.run import MapProgress, map_run
     from geograph_cli.mapping.store import partial_dir
@@ -201,25 +198,29 @@ def map_command(
         batch_size=batch_size, workers=workers, score_thr=score_thr, edge_thr=edge_thr,
         cluster=cluster, merge_radius_m=merge_radius,
         classes=tuple(class_names) if class_names else None, split=split, limit=limit,
-        radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
+        radius_m=radius, views=views, device=device, amp=amp, all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
         gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
     warnings = _Warnings()
+    stages = Stages()
 
     class Shown(MapProgress):
-        bar: ImageBar | None = None
+        """The library's stages on stderr (cli.progress.Stages)."""
+
+        def begin(self, stage: str, total: int | None = None) -> None:
+            stages.start(stage, total)
+
+        def end(self, stage: str, summary: str) -> None:
+            stages.finish(summary)
 
         def start(self, total: int, done: int) -> None:
-            self.bar = ImageBar(total, "detect")
-            if done:
-                self.bar.advance(done)
+            stages.start("detect", total, unit="img", done=done)
 
         def advance(self, count: int) -> None:
-            if self.bar is not None:
-                self.bar.advance(count)
+            stages.advance(count)
 
         def issue(self, message: str) -> None:
             warnings(message)
@@ -227,27 +228,24 @@ def map_command(
         def note(self, message: str) -> None:
             info(message)
 
-        def close(self) -> None:
-            if self.bar is not None:
-                self.bar.close()
-
-    shown = Shown()
     try:
-        run = map_run(src, model, out, options, shown)
+        run = map_run(src, model, out, options, Shown())
     except KeyboardInterrupt:
-        shown.close()
+        stages.close()
         warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
         raise typer.Exit(130) from None
     finally:
-        shown.close()
+        stages.close()
     if run.viz_count is not None:
         info(f"wrote {run.viz_count} scene picture(s) to {viz}")
     warnings.close()
+    detail("seconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in run.stats.seconds.items()))
     stdout.print(map_summary_table(run.stats, run.written))
 
 
 def register(app: typer.Typer) -> None:
     app.command(
         "map", help=map_command.__doc__,
-        epilog="Example: geograph map photos/ --model runs/r1 --out trees.gpkg --workers 2",
+        epilog="Example: geograph map photos/ -o trees.gpkg  (the newest runs/*/best.pt; "
+               "--model runs/r1 to choose)",
     )(map_command)

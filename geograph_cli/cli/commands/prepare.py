@@ -3,11 +3,13 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Literal
 
 import typer
 from rich.table import Table
 
 from geograph_cli.cli.console import info, stdout, warn
+from geograph_cli.cli.progress import Stages
 from geograph_cli.cli.validate import existing_path, positive
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS, ReadLimits
 from geograph_cli.data.prepare import FORMATS, PrepareSummary, prepare_dataset
@@ -36,10 +38,10 @@ def summary_table(summary: PrepareSummary) -> Table:
 
 
 def prepare(
-    src: Path = typer.Argument(..., help="Dataset folder to read."),
+    src: Path = typer.Argument(..., metavar="SRC", help="Dataset folder to read."),
     out: Path = typer.Option(..., "--out", "-o", help="Prepared folder to write (DATA/)."),
-    fmt: str = typer.Option("auto", "--format", "-f",
-                            help=f"Input layout: {' | '.join(FORMATS)}."),
+    fmt: Literal[FORMATS] = typer.Option(  # type: ignore[valid-type]
+        "auto", "--format", "-f", help="Input layout (auto: found from the folder)."),
     strict: bool = typer.Option(False, "--strict",
                                 help="Stop (exit 1) at the first bad item instead of skipping it."),
     copy: bool = typer.Option(False, "--copy", help="Copy images into DATA/images/."),
@@ -55,13 +57,14 @@ def prepare(
 ) -> None:
     """Read a dataset into one prepared folder: DATA/index.gpkg (cameras, annotations, scenes)."""
     existing_path("SRC", src)
-    if fmt not in FORMATS:
-        raise typer.BadParameter(f"must be one of {', '.join(FORMATS)} (got {fmt!r})",
-                                 param_hint="--format")
     positive("--max-pixels", max_pixels)
     limits = ReadLimits(max_pixels=max_pixels, allow_absolute_paths=allow_absolute_paths)
-    summary = prepare_dataset(src, out, fmt=fmt, strict=strict, copy=copy, overwrite=overwrite,
-                              limits=limits)
+    stages = Stages()
+    try:
+        summary = prepare_dataset(src, out, fmt=fmt, strict=strict, copy=copy,
+                                  overwrite=overwrite, limits=limits, progress=stages)
+    finally:
+        stages.close()
     for item in summary.skipped_items[:MAX_WARNINGS]:
         warn(f"skipped {item.path}: {item.reason}")
     if len(summary.skipped_items) > MAX_WARNINGS:

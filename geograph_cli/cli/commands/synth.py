@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
+from typing import Literal
 
 import typer
 
@@ -37,8 +38,9 @@ def parse_origin(text: str) -> tuple[float, float]:
 
 
 def synth(
-    out: Path = typer.Argument(..., help="Output folder (must be absent or empty)."),
-    kind: str = typer.Option(PANORAMA, "--kind",
+    out: Path = typer.Argument(..., metavar="OUT",
+                               help="Output folder (must be absent or empty)."),
+    kind: Literal[KINDS] = typer.Option(PANORAMA, "--kind",  # type: ignore[valid-type]
                              help="panorama (360°, class tree, VOC layout) or dashcam "
                                   "(class sign, COCO layout)."),
     cameras: int = typer.Option(40, "--cameras", help="Number of camera positions (images)."),
@@ -64,7 +66,7 @@ def synth(
     val_fraction: float = typer.Option(0.1, "--val-fraction", help="Fraction of scenes in val."),
     test_fraction: float = typer.Option(0.1, "--test-fraction",
                                         help="Fraction of scenes in test."),
-    origin: str = typer.Option("34.1478,-118.1445", "--origin",
+    origin: str = typer.Option("34.1478,-118.1445", "--origin", metavar="LAT,LON",
                                help="LAT,LON of the city centre (default Pasadena)."),
     quality: int = typer.Option(92, "--quality", help="JPEG quality, 1-100."),
     max_range: float = typer.Option(70.0, "--max-range",
@@ -73,8 +75,6 @@ def synth(
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty OUT."),
 ) -> None:
     """Write a synthetic city: images from true poses, annotations with noisy poses, truth."""
-    if kind not in KINDS:
-        raise UsageError(f"--kind must be one of {', '.join(KINDS)} (got {kind!r})")
     validate.positive("--cameras", cameras)
     default_w, default_h = DEFAULT_SIZES[kind]
     width = default_w if width is None else width

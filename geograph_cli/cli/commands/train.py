@@ -6,20 +6,21 @@ import json
 import logging
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Literal
 
 import typer
 
-from geograph_cli.cli.console import info, stdout, warn
+from geograph_cli.cli.console import info, set_verbosity, stdout, verbosity, warn
+from geograph_cli.cli.options import AmpOption, Cluster, DeviceOption, EdgeHead, Metadata, Stage
 from geograph_cli.cli.validate import existing_path, output_dir, parse_size, positive
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.errors import DataError, UsageError
+from geograph_cli.model.config import PRESETS
 
 if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
     from geograph_cli.model.config import DetectorConfig
 
-PRESET_NAMES = "cpu, d0 ... d7"
-STAGES = ("all", "detector")
+Preset = Literal[PRESETS]  # type: ignore[valid-type]  # cpu, d0 ... d7
 # What a run folder holds: --overwrite removes a non-empty --out only if it has one of them.
 RUN_MARKERS = ("config.json", "last.pt", "best.pt", "log.jsonl", "log.csv")
 
@@ -28,10 +29,8 @@ def detector_config(preset: str, classes: list[str], image_size: str | None,
                     backbone: str | None, fpn_channels: int | None, fpn_cells: int | None,
                     head_repeats: int | None, pretrained: bool) -> DetectorConfig:
     """The detector config from a preset and the options that override it."""
-    from geograph_cli.model.config import PRESETS, BackboneConfig, detector_preset
+    from geograph_cli.model.config import BackboneConfig, detector_preset
 
-    if preset not in PRESETS:
-        raise UsageError(f"--preset must be one of {', '.join(PRESETS)} (got {preset!r})")
     size = parse_size(image_size) if image_size else None
     cfg = detector_preset(preset, num_classes=len(classes), image_size=size)
     changes: dict[str, object] = {"pretrained": pretrained}
@@ -50,10 +49,14 @@ def detector_config(preset: str, classes: list[str], image_size: str | None,
 
 def train(
     data: Path = typer.Option(..., "--data", help="Prepared folder (geograph prepare)."),
-    out: Path = typer.Option(..., "--out", help="Run folder for checkpoints and logs."),
-    stage: str = typer.Option("all", "--stage", help="'all' (end to end) or 'detector'."),
-    preset: str = typer.Option("cpu", "--preset", help=f"Detector preset: {PRESET_NAMES}."),
-    image_size: str = typer.Option(None, "--image-size",
+    out: Path = typer.Option(None, "--out", "-o",
+                             help="Run folder for checkpoints and logs (default: runs/train, "
+                                  "runs/train2, ... under $GEOGRAPH_RUNS or the working "
+                                  "folder)."),
+    stage: Stage = typer.Option("all", "--stage",
+                                help="all (end to end) or detector (the detector alone)."),
+    preset: Preset = typer.Option("cpu", "--preset", help="Detector preset."),
+    image_size: str = typer.Option(None, "--image-size", metavar="WIDTHxHEIGHT",
                                    help="Model input WIDTHxHEIGHT, multiples of 128 "
                                         "(default: the preset's, 1024x512 for cpu)."),
     epochs: int = typer.Option(10, "--epochs", help="Passes over the training scenes."),
@@ -63,16 +66,16 @@ def train(
     lr: float = typer.Option(1e-3, "--lr", help="Adam learning rate."),
     seed: int = typer.Option(0, "--seed", help="Same seed, same result (on CPU)."),
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
-    device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    device: DeviceOption = "auto",
+    amp: AmpOption = False,
     max_views: int = typer.Option(None, "--views", help="Use at most K views of each scene."),
-    metadata: str = typer.Option("relative", "--metadata",
-                                 help="Camera metadata in the graph: relative, paper or none."),
-    cluster: str = typer.Option("cannot_link", "--cluster",
-                                help="Inference clustering: cannot_link or cc."),
+    metadata: Metadata = typer.Option("relative", "--metadata",
+                                      help="Camera metadata in the graph."),
+    cluster: Cluster = typer.Option("cannot_link", "--cluster", help="Inference clustering."),
     gnn_hidden: int = typer.Option(128, "--gnn-hidden", help="GNN width."),
-    edge_head: str = typer.Option("distance", "--edge-head",
-                                  help="Edge classifier: distance, bilinear or paper."),
-    backbone: str = typer.Option(None, "--backbone", help="Override the preset's backbone."),
+    edge_head: EdgeHead = typer.Option("distance", "--edge-head", help="Edge classifier."),
+    backbone: str = typer.Option(None, "--backbone", metavar="NAME",
+                                 help="Override the preset's backbone."),
     fpn_channels: int = typer.Option(None, "--fpn-channels", help="Override BiFPN width."),
     fpn_cells: int = typer.Option(None, "--fpn-cells", help="Override BiFPN cells."),
     head_repeats: int = typer.Option(None, "--head-repeats", help="Override head depth."),
@@ -104,8 +107,6 @@ def train(
     from geograph_cli.training.samples import AugmentConfig
 
     existing_path("--data", data)
-    if stage not in STAGES:
-        raise UsageError(f"--stage must be one of {', '.join(STAGES)} (got {stage!r})")
     for name, value in (("--epochs", epochs), ("--scenes-per-batch", scenes_per_batch),
                         ("--lr", lr), ("--gnn-hidden", gnn_hidden), ("--max-pixels", max_pixels)):
         positive(name, value)
@@ -117,9 +118,18 @@ def train(
             positive(name, value)
     if resume and init_detector:
         raise UsageError("--resume and --init-detector cannot be combined")
+    ctx = DistributedContext.from_env()
+    if out is None:
+        if resume:
+            raise UsageError("--resume needs --out RUN (the run to continue)")
+        if ctx.world_size > 1:  # the ranks could pick different folders
+            raise UsageError("under torchrun give --out RUN (every process writes one run)")
+        from geograph_cli.model.runs import next_run_dir
+
+        out = next_run_dir()
+        info(f"run folder: {out}")
     if resume and not (out / LAST_NAME).is_file():
         raise UsageError(f"--resume: {out / LAST_NAME} does not exist")
-    ctx = DistributedContext.from_env()
     dataset = PreparedDataset.open(data)
     classes = list(dataset.classes)
     if not classes:
@@ -139,10 +149,11 @@ def train(
     if not resume and ctx.is_main:  # only now, with the inputs checked, may --out go
         output_dir(out, overwrite, inputs=(data, init_detector, weights), markers=RUN_MARKERS,
                    what="run folder")
-    logging.basicConfig(level=logging.INFO, format="%(message)s")
+    logging.basicConfig(format="%(message)s")
+    set_verbosity(verbosity())  # the library's log lines follow -q / -v
     job = TrainJob(data, dataset, out, model_cfg, cfg, device,
                    None if weights is None else str(weights), init_detector, resume,
-                   max_pixels=max_pixels)
+                   max_pixels=max_pixels, amp=amp)
     result = train_run(job, ctx, progress=loss_bar, note=info, warn=warn)
     if ctx.is_main:
         stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
@@ -163,7 +174,8 @@ def train(
 def register(app: typer.Typer) -> None:
     app.command(
         "train", help=train.__doc__,
-        epilog="Example: geograph train --data data/ --out runs/r1 --epochs 20  "
-               "(detector only: --stage detector; 2 processes: torchrun --nproc-per-node 2 "
-               "-m geograph_cli train ...)",
+        epilog="Example: geograph train --data data/ --epochs 20  (writes runs/train, "
+               "runs/train2, ...; -o runs/r1 to name it; "
+               "detector only: --stage detector; 2 processes: torchrun --nproc-per-node 2 "
+               "-m geograph_cli train -o runs/r1 ...)",
     )(train)

@@ -37,8 +37,9 @@ def metrics_table(metrics: MapMetrics) -> Table:
 
 def triangulate(
     bearings: Path = typer.Argument(
-        ..., help="CSV with lat,lon,bearing[,depth][,camera] per observation (bearing in "
-                  "degrees clockwise from north)."),
+        ..., metavar="BEARINGS",
+        help="CSV with lat,lon,bearing[,depth][,camera] per observation (bearing in degrees "
+             "clockwise from north)."),
     out: Path = typer.Option(..., "--out", "-o", help="Map to write: .gpkg or .geojson."),
     max_range: float = typer.Option(50.0, "--max-range",
                                     help="Farthest object from a camera (metres)."),
