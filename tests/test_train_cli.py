@@ -80,8 +80,8 @@ def test_detector_stage_then_init_detector(cli, tiny_data, tmp_path) -> None:
         (["--image-size", "300x128"], "--image-size"),
         (["--image-size", "wide"], "--image-size"),
         (["--preset", "d9"], "--preset"),
-        (["--metadata", "gps"], "metadata"),
-        (["--edge-head", "mlp"], "edge_head"),
+        (["--metadata", "gps"], "--metadata"),
+        (["--edge-head", "mlp"], "--edge-head"),
         (["--resume"], "--resume"),
     ],
 )
