@@ -43,11 +43,12 @@ class ModelChoice:
 
 
 def runs_root(cwd: Path | None = None) -> Path:
-    """$GEOGRAPH_RUNS when set (and not empty), else cwd/runs (cwd: the working folder)."""
+    """$GEOGRAPH_RUNS when set (and not empty), else cwd/runs (cwd None: 'runs', relative
+    to the working folder, as the messages show it)."""
     env = os.environ.get(RUNS_ENV, "").strip()
     if env:
         return Path(env).expanduser()
-    return (cwd or Path.cwd()) / RUNS_DIR
+    return Path(RUNS_DIR) if cwd is None else cwd / RUNS_DIR
 
 
 def _is_geograph_run(run: Path) -> bool:
@@ -84,7 +85,8 @@ def default_model(cwd: Path | None = None, reference: Path | None = None) -> Mod
     reference = REFERENCE_MODEL if reference is None else reference
     if reference.is_file():
         return ModelChoice(reference, REFERENCE_NOTE)
-    where = f"${RUNS_ENV} = {root}" if os.environ.get(RUNS_ENV, "").strip() else str(root)
+    where = (f"${RUNS_ENV} = {root}" if os.environ.get(RUNS_ENV, "").strip()
+             else str(root.absolute()))
     raise UsageError(f"no model: no run with a {BEST_NAME} under {where}; train one with "
                      "'geograph train --data DATA/' (it lands there), or give --model RUN "
                      "(after 'geograph demo': --model geograph-demo/run)")
