@@ -164,3 +164,39 @@ def test_without_validation_the_last_epoch_is_best(tmp_path: Path, toy_data) -> 
                       None, tmp_path / "run", torch.device("cpu"))
     trainer.fit()
     assert load_checkpoint(tmp_path / "run" / BEST_NAME).epoch == 3
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_mixed_precision_trains(tmp_path: Path, toy_data, dtype) -> None:
+    """The --amp path (autocast around the loss; float16 with a gradient scaler), run on
+    the CPU, which has both autocast dtypes: the loss still falls and stays finite."""
+    cfg = TrainConfig(stage="toy", epochs=8, lr=0.05, workers=0, seed=1)
+    torch.manual_seed(cfg.seed)
+    trainer = Trainer(BoxCountTask(), cfg, toy_data[0], toy_data[1], tmp_path / "run",
+                      torch.device("cpu"), amp=dtype)
+    assert (trainer.scaler is not None) == (dtype == torch.float16)
+    trainer.fit()
+    rows = [json.loads(line) for line in (tmp_path / "run" / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["train_total"]) for r in rows)
+    assert rows[-1]["train_total"] < rows[0]["train_total"]
+
+
+def test_progress_hears_every_epoch_and_validation(tmp_path: Path, toy_data) -> None:
+    seen: list[tuple[str, int, int, dict | None]] = []
+
+    class Bar:
+        def __init__(self, total: int, description: str) -> None:
+            self.description, self.total, self.steps = description, total, 0
+
+        def update(self, losses: dict[str, float]) -> None:
+            self.steps += 1
+
+        def close(self, metrics: dict[str, float] | None = None) -> None:
+            seen.append((self.description, self.total, self.steps, metrics))
+
+    cfg = TrainConfig(stage="toy", epochs=2, workers=0, seed=1)
+    Trainer(BoxCountTask(), cfg, toy_data[0], toy_data[1], tmp_path / "run",
+            torch.device("cpu"), progress=Bar).fit()
+    assert [s[0] for s in seen] == ["epoch 1", "validate 1", "epoch 2", "validate 2"]
+    assert all(total == steps for _, total, steps, _ in seen)
+    assert seen[0][3] is None and seen[1][3] == {}  # the toy task has none of the shown keys
