@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import io
+import re
 from pathlib import Path
 
 import pytest
@@ -179,6 +180,6 @@ def test_stages_on_a_terminal_draw_bars_and_keep_the_summaries() -> None:
     with stages.stage("write"):
         pass
     stages.close()
-    text = buffer.getvalue()
-    assert "detect: 3 image(s), 7 detection(s)" in text and "write" in text
-    assert "3/3" in text
+    text = re.sub(r"\x1b\[[0-9;?]*[A-Za-z]", "", buffer.getvalue())  # colours, cursor
+    assert "✓ detect: 3 image(s), 7 detection(s) (" in text and "✓ write (" in text
+    assert "━" in text  # the live bar was drawn

@@ -1,9 +1,9 @@
 """Progress on stderr for every long job: one module, one behaviour.
 
 ``Stages`` shows the stages of a command (map: read, detect, associate, merge, refine,
-write; prepare: read, copy, index; ...). On a terminal each stage has a live line (a bar
-when its size is known, counts, rate and elapsed time) that stays on screen with its
-summary when the stage ends. When stderr is not a terminal (a log file, CI, tests) nothing
+write; prepare: read, copy, index; ...). On a terminal the running stage has a live line (a
+bar when its size is known, counts, rate and elapsed time); when it ends, a line with its
+summary takes its place. When stderr is not a terminal (a log file, CI, tests) nothing
 moves: each stage prints one line when it ends, ``stage: summary (1.2 s)``. Under -q
 nothing is shown. ``count_bar`` (a stage as a context manager with update(done, total),
 the callback the library's progress arguments take) and ``loss_bar`` (training epochs
@@ -61,7 +61,7 @@ class Stages:
         self.live = self.console.is_terminal and not out.quiet()
         self.progress: Progress | None = None
         self.columns: list[ProgressColumn] = [
-            SpinnerColumn(finished_text="[green]✓"), TextColumn("[bold]{task.description}"),
+            SpinnerColumn(), TextColumn("[bold]{task.description}"),
             BarColumn(), MofNCompleteColumn(), _RateColumn(), TimeElapsedColumn()]
         if eta:
             self.columns.append(TimeRemainingColumn())
@@ -110,9 +110,10 @@ class Stages:
         seconds = time.perf_counter() - self.started
         text = f"{self.name}: {summary}" if summary else self.name
         if self.progress is not None and self.task >= 0:
-            total = self.total if self.total is not None else max(self.done, 1)
-            self.progress.update(self.task, description=text, total=total, completed=total)
-            self.progress.stop_task(self.task)
+            # The finished stage leaves the live area as a plain line above it.
+            self.progress.remove_task(self.task)
+            self.progress.console.print(f"[green]✓[/green] {text} ({seconds:.1f} s)",
+                                        highlight=False)
         else:
             out.info(f"{text} ({seconds:.1f} s)")
         self.task = None
@@ -120,7 +121,7 @@ class Stages:
     def close(self) -> None:
         """End the display; an open stage is closed without a summary line."""
         if self.task is not None and self.progress is not None and self.task >= 0:
-            self.progress.stop_task(self.task)
+            self.progress.remove_task(self.task)
         self.task = None
         if self.progress is not None:
             self.progress.stop()
