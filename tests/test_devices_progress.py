@@ -134,8 +134,11 @@ def test_map_runs_under_autocast(cli, city, tmp_path, monkeypatch, dtype) -> Non
 
 # --- -q / -v and progress ----------------------------------------------------------------
 def test_map_progress_one_line_per_stage_off_a_terminal(cli, city, tmp_path) -> None:
-    res = cli("map", city, "--model", _model(city), "-o", tmp_path / "m.gpkg", *LOW)
+    res = cli("map", city, "--model", _model(city), "-o", tmp_path / "m.gpkg", "--verbose",
+              *LOW)
     assert res.code == 0, res.stderr
+    assert "seconds per stage: read" in res.stderr  # -v: the timings
+    assert console.verbosity() == console.VERBOSE
     starts = [line.split(":")[0] for line in res.stderr.splitlines()]
     for stage in ("read", "detect", "associate", "merge", "write"):
         assert starts.count(stage) == 1, (stage, res.stderr)
@@ -146,14 +149,10 @@ def test_map_progress_one_line_per_stage_off_a_terminal(cli, city, tmp_path) -> 
     assert "\r" not in res.stderr and "━" not in res.stderr  # no bar drawn
 
 
-def test_quiet_and_verbose(cli, city, tmp_path) -> None:
+def test_quiet_keeps_data_and_errors(cli, city, tmp_path) -> None:
     res = cli("map", city, "--model", _model(city), "-o", tmp_path / "q.gpkg", "-q", *LOW)
     assert res.code == 0 and res.stderr == "", res.stderr
     assert "objects" in res.stdout  # the data stays
-    res = cli("map", city, "--model", _model(city), "-o", tmp_path / "v.gpkg", "--verbose",
-              *LOW)
-    assert res.code == 0 and "seconds per stage: read" in res.stderr
-    assert console.verbosity() == console.VERBOSE
     res = cli("map", city, "--model", _model(city), "-o", tmp_path / "q.gpkg", "-q")
     assert res.code == 2 and "--overwrite" in res.stderr  # errors still show under -q
     res = cli("group", city, "-q")

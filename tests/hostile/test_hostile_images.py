@@ -57,7 +57,8 @@ def test_png_header_of_50000_squared_is_skipped_by_prepare(tmp_path, cli) -> Non
     assert_one_line(res.stderr, "big.png", "image too large", "100 Mpx")
 
 
-def test_pixel_cap_is_an_option_shown_in_help(tmp_path, cli) -> None:
+def test_pixel_cap_is_an_option_shown_in_help(tmp_path, cli, monkeypatch) -> None:
+    monkeypatch.setenv("COLUMNS", "200")  # the help text on one line, whatever the terminal
     src = make_voc(tmp_path / "src", [VocImage("p0"), VocImage("p1")])
     res = cli("prepare", src, "--out", tmp_path / "data", "--max-pixels", "1000")
     assert res.code == 1 and "no usable image" in res.stderr  # 128 x 64 > 1000 px: all skipped

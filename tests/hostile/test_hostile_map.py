@@ -87,7 +87,7 @@ def _copy_partial(partial: Path, tmp_path: Path) -> Path:
     return out
 
 
-def test_huge_header_image_is_skipped_by_map(city, tmp_path, cli) -> None:
+def test_huge_header_image_is_skipped_by_map(city, tmp_path, cli, monkeypatch) -> None:
     data = tmp_path / "data"
     shutil.copytree(city, data)
     ds = PreparedDataset.open(data)
@@ -98,6 +98,7 @@ def test_huge_header_image_is_skipped_by_map(city, tmp_path, cli) -> None:
     assert res.code == 0, res.stderr
     assert victim.name in res.stderr and "image too large" in res.stderr
     assert "Traceback" not in res.stderr
+    monkeypatch.setenv("COLUMNS", "200")  # the help text on one line, whatever the terminal
     help_text = " ".join(cli("map", "--help").stdout.split())
     assert "--max-pixels" in help_text and "100 Mpx" in help_text
 
