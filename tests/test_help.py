@@ -62,13 +62,14 @@ def test_the_cli_spelling_of_library_choices_matches_the_library() -> None:
     from geograph_cli.mapping.associate import EDGE_SOURCES
     from geograph_cli.mapping.options import ASSOCIATIONS, OBJECT_SCORES
     from geograph_cli.mapping.windows import EDGE_AGGREGATIONS
+    from geograph_cli.model.config import PRESETS
     from geograph_cli.model.gnn import EDGE_HEADS
     from geograph_cli.model.metadata import METADATA_KINDS
 
     pairs = [(options.Cluster, CLUSTER_METHODS), (options.EdgeSource, EDGE_SOURCES),
              (options.Association, ASSOCIATIONS), (options.ObjectScore, OBJECT_SCORES),
              (options.EdgeAggregate, EDGE_AGGREGATIONS), (options.EdgeHead, EDGE_HEADS),
-             (options.Metadata, METADATA_KINDS)]
+             (options.Metadata, METADATA_KINDS), (options.Preset, PRESETS)]
     for literal, values in pairs:
         assert set(get_args(literal)) == set(values), (literal, values)
     # The default of each comes first where the library says so.
@@ -98,3 +99,17 @@ def test_completion_is_offered(cli, monkeypatch) -> None:
     monkeypatch.setenv("COLUMNS", "200")
     res = cli("--help")
     assert "--install-completion" in res.stdout and "--show-completion" in res.stdout
+
+
+def test_help_loads_no_torch() -> None:
+    """--help answers at once: no command module imports torch at import time (a fresh
+    interpreter, since this one has torch loaded already)."""
+    import subprocess
+    import sys
+
+    code = ("import sys\nfrom geograph_cli.cli.main import run\n"
+            "try:\n    run(['map', '--help'])\nexcept SystemExit:\n    pass\n"
+            "print('torch' in sys.modules, file=sys.stderr)")
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=120, check=False)
+    assert res.stderr.strip().splitlines()[-1] == "False", res.stderr

@@ -113,3 +113,4 @@ ObjectScore = Literal["evidence", "detections"]          # mapping.options.OBJEC
 EdgeAggregate = Literal["mean", "max"]                   # mapping.windows.EDGE_AGGREGATIONS
 EdgeSource = Literal["gnn", "geometry", "mean", "max"]   # mapping.associate.EDGE_SOURCES
 Stage = Literal["all", "detector"]                       # training: the two stages
+Preset = Literal["cpu", "d0", "d1", "d2", "d3", "d4", "d5", "d6", "d7"]  # model.config.PRESETS

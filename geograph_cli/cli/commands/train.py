@@ -6,21 +6,27 @@ import json
 import logging
 from dataclasses import replace
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal
+from typing import TYPE_CHECKING
 
 import typer
 
 from geograph_cli.cli.console import info, set_verbosity, stdout, verbosity, warn
-from geograph_cli.cli.options import AmpOption, Cluster, DeviceOption, EdgeHead, Metadata, Stage
+from geograph_cli.cli.options import (
+    AmpOption,
+    Cluster,
+    DeviceOption,
+    EdgeHead,
+    Metadata,
+    Preset,
+    Stage,
+)
 from geograph_cli.cli.validate import existing_path, output_dir, parse_size, positive
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.errors import DataError, UsageError
-from geograph_cli.model.config import PRESETS
 
 if TYPE_CHECKING:  # torch-heavy modules load when the command runs, not for --help
     from geograph_cli.model.config import DetectorConfig
 
-Preset = Literal[PRESETS]  # type: ignore[valid-type]  # cpu, d0 ... d7
 # What a run folder holds: --overwrite removes a non-empty --out only if it has one of them.
 RUN_MARKERS = ("config.json", "last.pt", "best.pt", "log.jsonl", "log.csv")
 
