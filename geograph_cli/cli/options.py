@@ -3,8 +3,8 @@
 ``GeoCommand`` / ``GeoGroup`` are the click command classes of every ``geograph`` command
 (cli.main sets them): flags show no value placeholder (Typer writes ``<bool>``), the
 usage line names a required argument ``SRC`` rather than ``{SRC}``, and every command
-takes ``-q/--quiet`` and ``-v/--verbose``. The ``*Option`` aliases are the options several
-commands declare alike (``--device``, ``--amp``, ``-o/--out``).
+takes ``-q/--quiet`` and ``-v/--verbose``. ``DeviceOption`` / ``AmpOption`` are the options
+several commands declare alike; the Literal types below are the fixed choices.
 """
 
 from __future__ import annotations
