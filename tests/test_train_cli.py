@@ -144,10 +144,12 @@ def test_association_stage_needs_a_detector(cli, tiny_data, tmp_path) -> None:
 
 
 def test_cli_stage_names_are_the_librarys() -> None:
-    from geograph_cli.cli.commands.train import STAGES
+    from typing import get_args
+
+    from geograph_cli.cli.options import Stage
     from geograph_cli.training.tasks import TRAIN_STAGES
 
-    assert STAGES == TRAIN_STAGES
+    assert get_args(Stage) == TRAIN_STAGES
 
 
 @pytest.mark.parametrize(
@@ -158,8 +160,8 @@ def test_cli_stage_names_are_the_librarys() -> None:
         (["--image-size", "300x128"], "--image-size"),
         (["--image-size", "wide"], "--image-size"),
         (["--preset", "d9"], "--preset"),
-        (["--metadata", "gps"], "metadata"),
-        (["--edge-head", "mlp"], "edge_head"),
+        (["--metadata", "gps"], "--metadata"),
+        (["--edge-head", "mlp"], "--edge-head"),
         (["--resume"], "--resume"),
     ],
 )

@@ -7,13 +7,16 @@ the same model on the same CPU build of torch:
     python tools/reference_model.py --work ref-build/
 
 1. a synthetic city of 320 panoramas (1024x512, seed 13), prepared;
-2. the detector alone, 8 epochs at 512x256 input, from the packaged ImageNet backbone;
+2. the detector alone at 512x256 input from the packaged ImageNet backbone, 169 steps
+   (the shipped detector was trained with --epochs 10 --minutes 20, which stopped it at
+   step 169, in epoch 8; --max-steps 169 replays the same steps from the same seed);
 3. the dataset regrouped so that every image seeds a scene of its nearest cameras (more,
    overlapping training graphs for the GNN);
-4. the association stage: GNN, edge head and geo net on the frozen detector, 6 epochs;
+4. the association stage: GNN, edge head and geo net on the frozen detector, 6 epochs,
+   unaugmented (so the detector's outputs are computed once and cached);
 5. the best checkpoint of 4, cast to fp16 without optimiser state, written to --dest.
 
-About 40 CPU-minutes on 2 cores (README, "The reference model").
+About 40 CPU-minutes on 2 idle cores (README, "The reference model").
 """
 
 from __future__ import annotations
@@ -52,12 +55,13 @@ def main() -> None:
                           "--max-range", 40),
                  geograph("prepare", world, "--out", data)),
         lambda: geograph("train", "--stage", "detector", "--data", data, "--out", detector,
-                         "--image-size", SIZE, "--scenes-per-batch", 2, "--epochs", 8,
-                         "--seed", 0, "--workers", 1),
+                         "--image-size", SIZE, "--scenes-per-batch", 2, "--epochs", 10,
+                         "--max-steps", 169, "--seed", 0, "--workers", 1),
         lambda: geograph("group", data, "--all", "--radius", 30, "--views", 4),
         lambda: geograph("train", "--stage", "association", "--data", data, "--out",
                          association, "--init-detector", detector, "--image-size", SIZE,
-                         "--scenes-per-batch", 2, "--epochs", 6, "--seed", 0, "--workers", 1),
+                         "--scenes-per-batch", 2, "--epochs", 6, "--seed", 0, "--workers", 1,
+                         "--no-augment"),
         lambda: write_reference(association, args.dest),
     ]
     for step in steps[args.from_step - 1:]:

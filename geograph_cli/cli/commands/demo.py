@@ -30,7 +30,8 @@ def artefacts_table(paths: dict[str, Path], seconds: dict[str, float]) -> Table:
 
 
 def demo(
-    out: Path = typer.Option(Path("geograph-demo"), "--out", help="Folder for every artefact."),
+    out: Path = typer.Option(Path("geograph-demo"), "--out", "-o",
+                             help="Folder for every artefact."),
     train: bool = typer.Option(False, "--train",
                                help="Train a model from scratch on the city (about 9 minutes) "
                                     "instead of using the reference model."),
@@ -42,7 +43,7 @@ def demo(
                                        "other stages add about 2 minutes on 2 CPU cores)."),
     cameras: int = typer.Option(None, "--cameras",
                                 help="Panoramas in the city (default 40; 64 with --train)."),
-    image_size: str = typer.Option(None, "--image-size",
+    image_size: str = typer.Option(None, "--image-size", metavar="WIDTHxHEIGHT",
                                    help="--train: panorama and model input WIDTHxHEIGHT, "
                                         "multiples of 128 (default: 512x256 panoramas, 256x128 "
                                         "model input)."),

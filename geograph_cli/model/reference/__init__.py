@@ -12,6 +12,5 @@ from __future__ import annotations
 
 from pathlib import Path
 
-REFERENCE_MODEL = Path(__file__).with_name("synth_trees.pt")
-REFERENCE_NOTE = ("the reference model, trained on synthetic streets (not on your images: "
-                  "train your own with geograph train)")
+# Absent from a build without it (model.runs then has no fallback).
+REFERENCE_MODEL = Path(__file__).resolve().with_name("synth_trees.pt")
