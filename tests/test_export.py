@@ -157,3 +157,70 @@ def test_column_length_mismatch_is_a_value_error() -> None:
         detections_layer(["a"], np.zeros((2, 4)), [1.0], [0], LAT[:1], LON[:1])
     assert vector.layer_paths(Path("x.GPKG"), ["a", "b"]) == {"a": Path("x.GPKG"),
                                                               "b": Path("x.GPKG")}
+
+
+@pytest.mark.parametrize("suffix", [".gpkg", ".geojson", ".fgb", ".csv", ".kml"])
+def test_every_format_round_trips_every_layer(tmp_path: Path, suffix: str) -> None:
+    layers = standard_layers()
+    written = write_layers(tmp_path / f"map{suffix}", layers, all_layers=True)
+    assert len(written) == (1 if suffix == ".gpkg" else 4)
+    for name, layer in layers.items():
+        path = (tmp_path / f"map{suffix}" if suffix == ".gpkg"
+                else tmp_path / f"map.{name}{suffix}")
+        back = vector.read_layer(path, name)
+        assert back.crs.to_epsg() == 4326
+        assert len(back) == len(layer)
+        # Same columns (KML and CSV read back in their own order), same values.
+        assert set(back.columns) == set(layer.columns), name
+        for column in layer.columns:
+            if column == layer.geometry.name:
+                continue
+            want, got = layer[column].to_numpy(), back[column].to_numpy()
+            if want.dtype.kind in "fiu":
+                np.testing.assert_allclose(got.astype(float), want.astype(float),
+                                           err_msg=f"{name}.{column}")
+            else:
+                assert [str(v) for v in got] == [str(v) for v in want], f"{name}.{column}"
+        for a, b in zip(layer.geometry, back.geometry, strict=True):
+            assert a.geom_type == b.geom_type
+            np.testing.assert_allclose(np.asarray(b.coords), np.asarray(a.coords), atol=1e-9)
+    assert not list(tmp_path.glob(".*tmp"))
+
+
+def test_single_layer_formats_take_the_objects_layer(tmp_path: Path) -> None:
+    for suffix in (".fgb", ".csv", ".kml"):
+        assert write_layers(tmp_path / f"m{suffix}", standard_layers()) == [
+            tmp_path / f"m{suffix}"]
+        assert vector.read_layer(tmp_path / f"m{suffix}")["score"].tolist() == [0.9, 0.8, 0.7]
+    head = (tmp_path / "m.csv").read_text().splitlines()[0]
+    assert head.split(",")[:4] == ["lat", "lon", "id", "class"]
+
+
+def test_unknown_suffix_lists_the_supported_ones(tmp_path: Path) -> None:
+    with pytest.raises(UsageError, match=r"\.gpkg, \.geojson, \.fgb, \.csv, \.kml"):
+        write_layers(tmp_path / "map.shp", standard_layers())
+    with pytest.raises(UsageError, match=r"\(none\)"):
+        vector.layer_paths(tmp_path / "map", ["objects"])
+
+
+def test_gpkg_attribute_tables_are_written_beside_the_layers(tmp_path: Path) -> None:
+    import pandas as pd
+
+    meta = pd.DataFrame({"key": ["a"], "value": ["1"]})
+    write_layers(tmp_path / "m.gpkg", standard_layers(), tables={"meta": meta})
+    assert "meta" in [row[0] for row in pyogrio.list_layers(tmp_path / "m.gpkg")]
+    assert pyogrio.read_dataframe(tmp_path / "m.gpkg", layer="meta")["value"].tolist() == ["1"]
+    write_layers(tmp_path / "m.geojson", standard_layers(), tables={"meta": meta})
+    # A single-layer format has no place for tables: they are left out, nothing else written.
+    assert sorted(p.name for p in tmp_path.glob("m.*")) == ["m.geojson", "m.gpkg"]
+
+
+def test_unreadable_map_file_is_a_data_error(tmp_path: Path) -> None:
+    from geograph_cli.errors import DataError
+
+    (tmp_path / "bad.csv").write_text("a,b\n1,2\n")
+    with pytest.raises(DataError, match="bad.csv: a map CSV needs lat and lon"):
+        vector.read_layer(tmp_path / "bad.csv")
+    (tmp_path / "bad.fgb").write_bytes(b"not a flatgeobuf")
+    with pytest.raises(DataError, match="bad.fgb: cannot read"):
+        vector.read_layer(tmp_path / "bad.fgb")

@@ -21,7 +21,7 @@ PKG = "geograph_cli"
 FLOORS: dict[str, int] = {
     "": 0, "errors": 0, "files": 0, "geometry": 0, "clustering": 0,
     "data": 1, "model": 1, "metrics": 1, "export": 1, "synth": 1, "runtime": 1,
-    "training": 2, "mapping": 2, "evaluation": 2, "bearings": 2,
+    "training": 2, "mapping": 2, "evaluation": 2, "bearings": 2, "viewing": 2,
     "demo": 3,
     "cli": 4, "__main__": 4,
 }
@@ -39,6 +39,7 @@ ALLOWED_SIBLINGS: dict[str, set[str]] = {
     "evaluation": {"training", "bearings"},
     "mapping": set(),
     "bearings": set(),
+    "viewing": set(),
     "demo": set(),
     "cli": set(),
     "__main__": {"cli"},

@@ -59,7 +59,9 @@ def _model(city: Path) -> Path:
 
 
 def _read(path: Path) -> dict[str, gpd.GeoDataFrame]:
-    return {name: gpd.read_file(path, layer=name) for name in pyogrio.list_layers(path)[:, 0]}
+    """The map's spatial layers (not its meta and layer_styles tables)."""
+    return {name: gpd.read_file(path, layer=name)
+            for name, geometry in pyogrio.list_layers(path) if geometry is not None}
 
 
 def test_map_writes_four_consistent_layers_in_wgs84(cli, city, tmp_path) -> None:
@@ -219,6 +221,7 @@ def test_existing_out_without_overwrite_exits_2_before_work(cli, city, tmp_path)
         (["--cluster", "kmeans"], "--cluster"),
         (["--device", "tpu"], "--device"),
         (["--out", "map.shp"], ".shp"),
+        (["--out", "map.txt"], ".gpkg, .geojson, .fgb, .csv, .kml"),
         (["--resume"], "--resume"),
     ],
 )

@@ -20,7 +20,8 @@ from geograph_cli.cli import commands
 from geograph_cli.errors import GeoGraphError
 
 # The order commands are listed in `geograph --help`: the order of the workflow.
-WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "triangulate", "demo")
+WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "view", "triangulate",
+                  "demo")
 
 app = typer.Typer(
     name="geograph",

@@ -98,7 +98,8 @@ def truth_objects(dataset: PreparedDataset, split: str | None,
 
 def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score"
                      ) -> PredictedObjects:
-    """The Point objects of a map (.gpkg layer ``layer``, or a .geojson file) in degrees.
+    """The Point objects of a map (.gpkg layer ``layer``, or a single-layer .geojson, .fgb,
+    .csv or .kml file) in degrees.
 
     A layer in another CRS is reprojected to EPSG:4326; one without a CRS is refused (its
     coordinates could be anything). DataError naming the file for a missing layer, a
@@ -110,22 +111,29 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
     path = Path(path)
     if not path.is_file():
         raise DataError("map file not found", path=path)
+    from geograph_cli.export.vector import SUFFIXES, read_layer
+
     suffix = path.suffix.lower()
-    if suffix not in (".gpkg", ".geojson", ".json"):
-        raise DataError(f"unsupported map format {path.suffix or '(none)'} (use .gpkg or "
-                        ".geojson)", path=path)
-    try:
-        layers = [str(n) for n in pyogrio.list_layers(path)[:, 0]]
-    except Exception as exc:  # pyogrio raises several error types for unreadable files
-        raise DataError(f"not a readable map ({exc.__class__.__name__})", path=path) from exc
-    if suffix == ".gpkg" and layer not in layers:
-        raise DataError(f"no layer {layer!r} (layers: {', '.join(layers) or 'none'})", path=path)
-    try:
-        frame = gpd.read_file(path, layer=layer if suffix == ".gpkg" else None,
-                              engine="pyogrio")
-    except Exception as exc:
-        raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
-                        path=path) from exc
+    if suffix not in (*SUFFIXES, ".json"):
+        raise DataError(f"unsupported map format {path.suffix or '(none)'} (use "
+                        f"{', '.join(SUFFIXES)})", path=path)
+    if suffix in (".csv", ".kml", ".fgb"):  # the formats our writer shapes on its own
+        frame = read_layer(path)
+    else:
+        try:
+            layers = [str(n) for n in pyogrio.list_layers(path)[:, 0]]
+        except Exception as exc:  # pyogrio raises several error types for unreadable files
+            raise DataError(f"not a readable map ({exc.__class__.__name__})",
+                            path=path) from exc
+        if suffix == ".gpkg" and layer not in layers:
+            raise DataError(f"no layer {layer!r} (layers: {', '.join(layers) or 'none'})",
+                            path=path)
+        try:
+            frame = gpd.read_file(path, layer=layer if suffix == ".gpkg" else None,
+                                  engine="pyogrio")
+        except Exception as exc:
+            raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
+                            path=path) from exc
     if score_column not in frame.columns:
         raise DataError(f"layer {layer!r} has no {score_column!r} column (columns: "
                         f"{', '.join(c for c in frame.columns if c != 'geometry') or 'none'})",

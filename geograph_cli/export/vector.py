@@ -1,4 +1,11 @@
-"""Writing map layers (objects, detections, cameras, rays) as GeoPackage or GeoJSON.
+"""Writing map layers (objects, detections, cameras, rays) by the file's suffix.
+
+Formats (``SUFFIXES``): ``.gpkg`` holds every layer in one file, plus attribute tables
+(``meta``, ``layer_styles``); ``.geojson``, ``.fgb`` (FlatGeobuf), ``.csv`` and ``.kml`` hold
+one layer each: ``objects`` (else the first layer) goes to the named file, and with
+all_layers every layer goes to ``<stem>.<layer><suffix>`` beside it. A CSV has ``lat`` and
+``lon`` columns (degrees) then the attributes for a point layer, and a ``wkt`` column for
+any other geometry. ``read_layer`` reads each format back to the same columns.
 
 Every layer is EPSG:4326 (lon, lat). A write goes to a temporary folder beside the target
 and is moved into place with ``os.replace`` only once every file is complete, so a crash
@@ -16,35 +23,50 @@ from pathlib import Path
 
 import geopandas as gpd
 import numpy as np
+import pandas as pd
+import pyogrio
 import pyogrio.errors
 import shapely
 
-from geograph_cli.errors import RunError, UsageError
+from geograph_cli.errors import DataError, RunError, UsageError
 from geograph_cli.files import apply_umask
 
 CRS = "EPSG:4326"
-SUFFIXES = {".gpkg": "GPKG", ".geojson": "GeoJSON"}
+# suffix -> GDAL driver; only GPKG holds several layers (and attribute tables) in one file.
+SUFFIXES = {".gpkg": "GPKG", ".geojson": "GeoJSON", ".fgb": "FlatGeobuf", ".csv": "CSV",
+            ".kml": "KML"}
+MULTI_LAYER = (".gpkg",)
 PRIMARY_LAYER = "objects"
+# Columns the KML reader adds (the KML schema's own); the Placemark id takes "id", so ours
+# comes back as "id2".
+_KML_COLUMNS = ("Name", "description", "timestamp", "begin", "end", "altitudeMode",
+                "tessellate", "extrude", "visibility", "drawOrder", "icon")
 _LAYER_NAME = re.compile(r"^[A-Za-z_][A-Za-z0-9_]*$")
 _WRITE_ERRORS = (OSError, pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError,
                  pyogrio.errors.FieldError, pyogrio.errors.GeometryError,
                  pyogrio.errors.FeatureError)
 
 
+def check_suffix(path: Path, what: str = "") -> str:
+    """The lower-case suffix of a map file; UsageError listing the supported ones."""
+    suffix = Path(path).suffix.lower()
+    if suffix not in SUFFIXES:
+        raise UsageError(f"{what + ' ' if what else ''}{path}: unsupported map format "
+                         f"{Path(path).suffix or '(none)'} (use {', '.join(SUFFIXES)})")
+    return suffix
+
+
 def layer_paths(path: Path, layer_names: Sequence[str], all_layers: bool = False
                 ) -> dict[str, Path]:
-    """The file each layer goes to: one GeoPackage for all, or GeoJSON files.
+    """The file each layer goes to: one GeoPackage for all, or one file per layer.
 
-    GeoJSON holds one layer: the ``objects`` layer (else the first) goes to ``path``; with
-    all_layers every layer goes to ``<stem>.<layer>.geojson`` beside it.
+    A single-layer format (.geojson, .fgb, .csv, .kml) takes the ``objects`` layer (else the
+    first) at ``path``; with all_layers every layer goes to ``<stem>.<layer><suffix>``.
     """
-    suffix = path.suffix.lower()
-    if suffix not in SUFFIXES:
-        raise UsageError(f"{path}: unsupported map format {path.suffix or '(none)'} "
-                         f"(use {' or '.join(SUFFIXES)})")
+    suffix = check_suffix(path)
     if not layer_names:
         raise ValueError("no layers to write")
-    if suffix == ".gpkg":
+    if suffix in MULTI_LAYER:
         return {name: path for name in layer_names}
     if all_layers:
         return {name: path.with_name(f"{path.stem}.{name}{path.suffix}") for name in layer_names}
@@ -53,11 +75,14 @@ def layer_paths(path: Path, layer_names: Sequence[str], all_layers: bool = False
 
 
 def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: bool = False,
-                 all_layers: bool = False) -> list[Path]:
-    """Write layers to ``path`` (.gpkg: all in one file; .geojson: see layer_paths).
+                 all_layers: bool = False,
+                 tables: Mapping[str, pd.DataFrame] | None = None) -> list[Path]:
+    """Write layers to ``path`` by its suffix (see the module notes and layer_paths).
 
-    Returns the files written. Raises UsageError for an existing target without
-    overwrite, RunError when the writer fails (nothing is left behind then).
+    tables: attribute tables without geometry (e.g. ``meta``, ``layer_styles``), written
+    into a .gpkg after the layers and left out of single-layer formats. Returns the files
+    written. Raises UsageError for an existing target without overwrite, RunError when the
+    writer fails (nothing is left behind then).
     """
     path = Path(path)
     for name in layers:
@@ -78,9 +103,19 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
             tmp = staged.setdefault(target, staging / target.name)
             frame = _in_wgs84(layers[name])
             try:
-                frame.to_file(tmp, layer=name, driver=driver, engine="pyogrio")
+                _write_one(frame, tmp, name, driver)
             except _WRITE_ERRORS as exc:
                 raise RunError(f"could not write layer {name!r} to {target}: {exc}") from exc
+        if driver == "GPKG":
+            for name, table in (tables or {}).items():
+                if not _LAYER_NAME.match(name) or name in layers:
+                    raise ValueError(f"table name {name!r} must be a new plain identifier")
+                try:
+                    pyogrio.write_dataframe(table, staging / path.name, layer=name,
+                                            driver="GPKG")
+                except _WRITE_ERRORS as exc:
+                    raise RunError(f"could not write table {name!r} to {path}: {exc}") \
+                        from exc
         for target, tmp in staged.items():
             if tmp.is_file():
                 apply_umask(tmp, directory=False)
@@ -88,6 +123,69 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
         return sorted(staged)
     finally:
         shutil.rmtree(staging, ignore_errors=True)
+
+
+def _write_one(frame: gpd.GeoDataFrame, tmp: Path, name: str, driver: str) -> None:
+    """One layer into tmp with the driver (tmp may already hold other GPKG layers)."""
+    if driver == "CSV":
+        _csv_frame(frame).to_csv(tmp, index=False)
+    elif driver == "KML":
+        # KML's schema has no 64-bit integers (GDAL would write them as strings).
+        kml = frame.copy()
+        for column in kml.columns:
+            if kml[column].dtype.kind in "iu":
+                kml[column] = kml[column].astype(np.int32)
+        kml.to_file(tmp, layer=name, driver="KML", engine="pyogrio")
+    elif driver == "FlatGeobuf":
+        # No spatial index: it would reorder the features (ids are positions elsewhere).
+        frame.to_file(tmp, layer=name, driver=driver, engine="pyogrio", SPATIAL_INDEX="NO")
+    else:
+        frame.to_file(tmp, layer=name, driver=driver, engine="pyogrio")
+
+
+def _csv_frame(frame: gpd.GeoDataFrame) -> pd.DataFrame:
+    """lat, lon (degrees) then the attributes for points; attributes then wkt otherwise."""
+    attributes = pd.DataFrame(frame.drop(columns=frame.geometry.name))
+    geometry = frame.geometry
+    if len(frame) == 0 or bool((geometry.geom_type == "Point").all()):
+        coords = pd.DataFrame({"lat": geometry.y.to_numpy(), "lon": geometry.x.to_numpy()},
+                              index=frame.index)
+        return pd.concat([coords, attributes], axis=1)
+    return attributes.assign(wkt=shapely.to_wkt(geometry.to_numpy(), rounding_precision=-1))
+
+
+def read_layer(path: Path, layer: str | None = None) -> gpd.GeoDataFrame:
+    """A map layer of any supported format as written by write_layers (EPSG:4326 for
+    .csv and .kml; the file's own CRS otherwise). layer: a .gpkg layer (None: the first).
+
+    Raises DataError naming the file when it cannot be read.
+    """
+    path = Path(path)
+    suffix = check_suffix(path)
+    try:
+        if suffix == ".csv":
+            table = pd.read_csv(path, keep_default_na=True)
+            if {"lat", "lon"} <= set(table.columns):
+                points = shapely.points(table.pop("lon").to_numpy(float),
+                                        table.pop("lat").to_numpy(float))
+                return gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(points, crs=CRS))
+            if "wkt" in table.columns:
+                shapes = shapely.from_wkt(table.pop("wkt").to_numpy(str))
+                return gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(shapes, crs=CRS))
+            raise DataError("a map CSV needs lat and lon (or wkt) columns", path=path)
+        frame = gpd.read_file(path, layer=layer if suffix in MULTI_LAYER else None,
+                              engine="pyogrio")
+    except (OSError, ValueError, pd.errors.ParserError, pyogrio.errors.DataSourceError,
+            pyogrio.errors.DataLayerError, shapely.errors.GEOSException) as exc:
+        if isinstance(exc, DataError):
+            raise
+        raise DataError(f"cannot read it as a map layer ({exc.__class__.__name__})",
+                        path=path) from exc
+    if suffix == ".kml":
+        frame = frame.drop(columns=[c for c in (*_KML_COLUMNS, "id") if c in frame.columns])
+        frame = frame.rename(columns={"id2": "id"})
+        frame = frame.set_geometry(shapely.force_2d(frame.geometry.to_numpy()), crs=CRS)
+    return frame
 
 
 def _in_wgs84(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
@@ -163,10 +261,12 @@ def objects_layer(lat: np.ndarray, lon: np.ndarray, score: np.ndarray,
 
 def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,
                      object_id: np.ndarray, lat: np.ndarray, lon: np.ndarray,
-                     class_name: str | Sequence[str] = "object") -> gpd.GeoDataFrame:
+                     class_name: str | Sequence[str] = "object",
+                     extra: dict[str, np.ndarray] | None = None) -> gpd.GeoDataFrame:
     """Detections as Points at their per-view ground position (degrees).
 
-    boxes (N, 4) xyxy pixels; object_id (N,): the map object each belongs to, -1 none.
+    boxes (N, 4) xyxy pixels; object_id (N,): the map object each belongs to, -1 none;
+    then the extra columns (name -> (n,) values) in order.
     """
     n = len(np.atleast_1d(lat))
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
@@ -178,6 +278,7 @@ def detections_layer(image: Sequence[str], boxes: np.ndarray, score: np.ndarray,
         "xmin": boxes[:, 0], "ymin": boxes[:, 1], "xmax": boxes[:, 2], "ymax": boxes[:, 3],
         "score": _column(score, n, float, "score"),
         "object_id": _column(object_id, n, np.int64, "object_id"),
+        **_extra_columns(extra, n),
     })
 
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -32,9 +33,13 @@ def map_layers(result: MapResult) -> dict[str, Any]:
     det_lat, det_lon = frame.to_geo(result.places.pos[:, 0], result.places.pos[:, 1]) \
         if len(table) else (np.zeros(0), np.zeros(0))
     det_images = [images.ids[i] for i in table.image]
+    # An absolute path, so QGIS (and geograph view) can open the photo wherever the map is.
+    paths = [str(Path(p).resolve()) for p in images.paths]
     detections = detections_layer(det_images, table.boxes_image, table.score, result.labels,
                                   np.atleast_1d(det_lat), np.atleast_1d(det_lon),
-                                  names[table.label] if len(table) else [])
+                                  names[table.label] if len(table) else [],
+                                  {"image_path": np.array([paths[i] for i in table.image],
+                                                          dtype=object)})
     ok = np.flatnonzero(result.ok_image)
     cam_lat, cam_lon, heading = images.lat, images.lon, images.heading_deg
     extra = None

@@ -288,6 +288,7 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
     from geograph_cli.mapping.layers import map_layers
     from geograph_cli.mapping.localize import localise_detections
+    from geograph_cli.mapping.provenance import map_tables
     from geograph_cli.mapping.store import partial_dir, run_manifest
     from geograph_cli.mapping.viz import write_map_viz
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
@@ -344,7 +345,8 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     t1 = time.perf_counter()
     written = write_layers(out, map_layers(result),
                            overwrite=options.overwrite or options.resume,
-                           all_layers=options.all_layers)
+                           all_layers=options.all_layers,
+                           tables=map_tables(src, loaded.path, options, loaded.classes))
     viz_count = None
     if options.viz is not None:
         viz_count = write_map_viz(result, inputs.scenes, inputs.scene_names, options.viz,

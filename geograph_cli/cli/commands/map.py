@@ -78,9 +78,9 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
         raise UsageError(f"--cluster must be one of {', '.join(CLUSTER_METHODS)} (got {cluster!r})")
     if device not in DEVICES:
         raise UsageError(f"--device must be one of {', '.join(DEVICES)} (got {device!r})")
-    if out.suffix.lower() not in (".gpkg", ".geojson"):
-        raise UsageError(f"--out {out}: unsupported map format {out.suffix or '(none)'} "
-                         "(use .gpkg or .geojson)")
+    from geograph_cli.export.vector import check_suffix
+
+    check_suffix(out, "--out")
 
 
 def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -> None:
@@ -105,7 +105,9 @@ def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -
 def map_command(
     src: Path = typer.Argument(..., help="Folder of posed JPEG/PNG images, or a prepared DATA."),
     model: Path = typer.Option(..., "--model", help="Run folder (best.pt / last.pt) or a .pt."),
-    out: Path = typer.Option(Path("map.gpkg"), "--out", help="Map file: .gpkg or .geojson."),
+    out: Path = typer.Option(Path("map.gpkg"), "--out",
+                             help="Map file: .gpkg (every layer), or .geojson, .fgb, .csv or "
+                                  ".kml (objects; --all-layers: a file per layer)."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
     batch_size: int = typer.Option(4, "--batch-size", help="Images per detector batch."),
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
@@ -165,7 +167,8 @@ def map_command(
         help="evidence: detection score x views seen / expected x ray agreement; "
              "detections: the mean detection score."),
     all_layers: bool = typer.Option(False, "--all-layers",
-                                    help="GeoJSON: one file per layer beside OUT."),
+                                    help="Single-layer formats: one file per layer "
+                                         "(<stem>.<layer><suffix>)."),
     viz: Path = typer.Option(None, "--viz", help="Folder for one JPEG per scene with boxes "
                                                  "coloured by object."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run."),

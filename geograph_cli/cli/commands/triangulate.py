@@ -39,7 +39,8 @@ def triangulate(
     bearings: Path = typer.Argument(
         ..., help="CSV with lat,lon,bearing[,depth][,camera] per observation (bearing in "
                   "degrees clockwise from north)."),
-    out: Path = typer.Option(..., "--out", "-o", help="Map to write: .gpkg or .geojson."),
+    out: Path = typer.Option(..., "--out", "-o",
+                             help="Map to write: .gpkg, .geojson, .fgb, .csv or .kml."),
     max_range: float = typer.Option(50.0, "--max-range",
                                     help="Farthest object from a camera (metres)."),
     bearing_sigma: float = typer.Option(1.5, "--bearing-sigma",
@@ -64,7 +65,8 @@ def triangulate(
                               "precision/recall/F1 at 2, 4 and 8 m."),
     json_out: Path | None = typer.Option(None, "--json", help="Also write the figures as JSON."),
     all_layers: bool = typer.Option(False, "--all-layers",
-                                    help="GeoJSON: one file per layer (<stem>.<layer>.geojson)."),
+                                    help="Single-layer formats: one file per layer "
+                                         "(<stem>.<layer><suffix>)."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace existing outputs."),
 ) -> None:
     """Map objects from bearings alone: rays from different cameras crossing in one point."""

@@ -1,0 +1,64 @@
+"""What a map GeoPackage records about how it was made, and the QGIS styles it carries.
+
+``meta`` (key/value, as the prepared index's): format_version, created_by (geograph and
+its version), created (UTC, ISO 8601), command_line, source (the mapped folder), model
+(the checkpoint file) and model_sha256 (its bytes), classes (JSON, model order), options
+(every MapOptions setting, JSON, with edge_thr and cluster resolved to the model's).
+``layer_styles``: export.qgis's styles, so the layers open coloured in QGIS.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shlex
+import sys
+from dataclasses import asdict
+from datetime import datetime, timezone
+from pathlib import Path
+from typing import Any
+
+from geograph_cli import __version__
+from geograph_cli.mapping.options import MapOptions
+
+MAP_FORMAT_VERSION = "1"
+
+
+def file_sha256(path: Path, block: int = 1 << 20) -> str:
+    """Hex SHA-256 of a file's bytes."""
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(block):
+            digest.update(chunk)
+    return digest.hexdigest()
+
+
+def map_provenance(src: Path, model_path: Path, options: MapOptions, classes: list[str],
+                   argv: list[str] | None = None, now: datetime | None = None
+                   ) -> dict[str, str]:
+    """The ``meta`` rows of a map (see the module notes); argv: the command line (None:
+    this process's)."""
+    settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v)
+                                for k, v in asdict(options).items()}
+    argv = sys.argv if argv is None else argv
+    return {
+        "format_version": MAP_FORMAT_VERSION,
+        "created_by": f"geograph {__version__}",
+        "geograph_version": __version__,
+        "created": (now or datetime.now(timezone.utc)).isoformat(timespec="seconds"),
+        "command_line": " ".join(shlex.quote(a) for a in argv),
+        "source": str(Path(src).resolve()),
+        "model": str(Path(model_path).resolve()),
+        "model_sha256": file_sha256(model_path),
+        "classes": json.dumps(list(classes)),
+        "options": json.dumps(settings, sort_keys=True),
+    }
+
+
+def map_tables(src: Path, model_path: Path, options: MapOptions, classes: list[str]
+               ) -> dict[str, Any]:
+    """The attribute tables of a map GeoPackage: ``meta`` and ``layer_styles``."""
+    from geograph_cli.export.qgis import layer_styles_table, map_styles, meta_table
+
+    return {"meta": meta_table(map_provenance(src, model_path, options, classes)),
+            "layer_styles": layer_styles_table(map_styles(classes))}

@@ -1,0 +1,1 @@
+"""``geograph view``: a map file -> one self-contained HTML page (viewing.page)."""
