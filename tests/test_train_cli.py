@@ -46,6 +46,11 @@ def test_end_to_end_training_writes_a_self_contained_checkpoint(cli, tiny_data, 
     task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes, load_weights=False)
     task.model.load_state_dict(ckpt.model_state)
     assert (run_dir / LAST_NAME).is_file() and (run_dir / "config.json").is_file()
+    # The curves of the log: loss, detection/grouping and geo panels side by side.
+    import cv2
+
+    curves = cv2.imread(str(run_dir / "curves.png"))
+    assert curves is not None and curves.shape[1] > 2 * curves.shape[0]
 
     # Resume continues the same run to more epochs.
     res = cli("train", "--data", tiny_data, "--out", run_dir, "--epochs", "3", "--resume",

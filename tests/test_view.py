@@ -82,9 +82,9 @@ def test_thumbnail_crop_is_the_padded_box(tmp_path: Path) -> None:
     import base64
 
     rgb = cv2.cvtColor(cv2.imread(str(write_photo(tmp_path / "p.jpg"))), cv2.COLOR_BGR2RGB)
-    jpeg = base64.b64decode(crop_thumbnail(rgb, np.array([80, 30, 120, 70]), 48))
-    thumb = cv2.imdecode(np.frombuffer(jpeg, np.uint8), cv2.IMREAD_COLOR)
-    assert thumb.shape[0] == 48 and abs(thumb.shape[1] - 48) <= 1  # square box, square crop
+    text, width = crop_thumbnail(rgb, np.array([80, 30, 120, 70]), 48)
+    thumb = cv2.imdecode(np.frombuffer(base64.b64decode(text), np.uint8), cv2.IMREAD_COLOR)
+    assert thumb.shape[:2] == (48, width) and abs(width - 48) <= 1  # square box, square crop
     centre = thumb[24, 24]
     assert centre[1] > 150 and centre[0] < 100  # the green object in the middle (BGR)
     assert abs(int(thumb[1, 1, 1]) - 128) < 30  # grey padding at the corner

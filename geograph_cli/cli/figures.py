@@ -15,7 +15,8 @@ if TYPE_CHECKING:  # matplotlib / torch load when a figure is drawn
 HAVERSINE_PLOTS = ("haversine_error_hist.png", "haversine_pr.png", "haversine_map.png")
 
 
-MODEL_PLOTS = ("model_error_hist.png", "model_reid_pr.png", "model_map.png")
+MODEL_PLOTS = ("model_error_hist.png", "model_reid_pr.png", "model_map.png",
+               "model_objects_per_true.png")
 
 
 def haversine_plots(ev: MapEvaluation, plots: Path) -> list[Path]:
@@ -37,10 +38,11 @@ def haversine_plots(ev: MapEvaluation, plots: Path) -> list[Path]:
 
 
 def model_plots(runs: dict[str, ModelEvaluation], plots: Path) -> list[Path]:
-    """Geo error histogram and re-ID P/R per method, error map of ours."""
+    """Geo error histogram, re-ID P/R and objects per true object per method, error map of
+    ours."""
     import numpy as np
 
-    from geograph_cli.export.plots import error_histogram, error_map, pr_curves
+    from geograph_cli.export.plots import error_histogram, error_map, objects_per_true, pr_curves
 
     evaluators = {METHOD_TITLES[k]: r.evaluators[k] for k, r in runs.items()}
     curves = {}
@@ -56,4 +58,6 @@ def model_plots(runs: dict[str, ModelEvaluation], plots: Path) -> list[Path]:
         error_map(pairs[:, 2], pairs[:, 3], pairs[:, 0], pairs[:, 1],
                   np.column_stack([index, index]), plots / MODEL_PLOTS[2],
                   title="GeoGraph objects vs the true objects they stand for"),
+        objects_per_true({k: np.asarray(ev.objects_of_true) for k, ev in evaluators.items()},
+                         plots / MODEL_PLOTS[3], "Predicted objects per true object (scenes)"),
     ]

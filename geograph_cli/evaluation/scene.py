@@ -71,6 +71,8 @@ class SceneEvaluator:
     groupings: list[SceneEdges] = field(default_factory=list)
     n_objects_seen: int = 0  # predicted objects holding a matched detection
     n_true_seen: int = 0  # true objects with a matched detection
+    # Per true object seen in a scene: the predicted objects holding its detections.
+    objects_of_true: list[int] = field(default_factory=list)
     geo_errors_m: list[float] = field(default_factory=list)
     # (pred_lat, pred_lon, true_lat, true_lon) degrees of each scored object, for plots.
     geo_pairs: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -119,6 +121,8 @@ class SceneEvaluator:
         matched = det_object >= 0
         self.n_objects_seen += len(np.unique(object_id[matched]))
         self.n_true_seen += len(np.unique(det_object[matched]))
+        for true in np.unique(det_object[matched]):
+            self.objects_of_true.append(len(np.unique(object_id[det_object == true])))
 
     def _add_positions(self, det_object: np.ndarray, object_id: np.ndarray,
                        object_lat: np.ndarray, object_lon: np.ndarray,

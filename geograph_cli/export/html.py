@@ -38,7 +38,8 @@ RAY_HEX = "#7b3294"
 @dataclass
 class PageData:
     """What the page shows. objects: dicts with id, class, score, lat, lon, rays
-    ([[cam_lat, cam_lon], ...]), thumbs (base64 JPEG strings) and further attributes;
+    ([[cam_lat, cam_lon], ...]), thumbs ({image, jpeg (base64), width, height}) and
+    attributes (a dict shown in the popup);
     cameras: dicts with image, lat, lon, heading; meta: the map's provenance rows."""
 
     title: str
@@ -99,7 +100,8 @@ _CSS = """<style>
   border: 1px solid #333; border-radius: 6px; vertical-align: -1px; }
 .gg-popup table { border-collapse: collapse; font: 12px sans-serif; }
 .gg-popup td { padding: 1px 6px 1px 0; }
-.gg-popup img { height: 96px; margin: 3px 3px 0 0; border: 1px solid #999; }
+.gg-thumbs { white-space: nowrap; }
+.gg-popup img { margin: 3px 3px 0 0; border: 1px solid #999; }
 </style>"""
 
 _SCRIPT = """
@@ -139,13 +141,16 @@ _SCRIPT = """
       table.appendChild(row);
     });
     box.appendChild(table);
+    var strip = el("div", null, "gg-thumbs");
     o.thumbs.forEach(function (t) {
       var img = el("img", null, "gg-thumb"); img.src = "data:image/jpeg;base64," + t.jpeg;
-      img.title = t.image; box.appendChild(img);
+      img.title = t.image; img.width = t.width; img.height = t.height;
+      strip.appendChild(img);
     });
+    box.appendChild(strip);
     var marker = L.circleMarker([o.lat, o.lon], {radius: 8, color: "#1b1b1b", weight: 1.5,
       fillOpacity: 1, fillColor: colour(o.score), className: "gg-object"});
-    marker.bindPopup(box, {maxWidth: 440});
+    marker.bindPopup(box, {maxWidth: 640, autoPanPadding: [20, 20]});
     marker.on("click", function () {
       rays.clearLayers();
       o.rays.forEach(function (r) {

@@ -1,284 +1,74 @@
-"""Figures for a person, drawn with OpenCV (no plotting library): PNGs with axes and legends.
+"""Figures for a person, drawn with matplotlib (Agg, no display): PNGs of eval and train.
 
-``Figure`` is a minimal 2-D chart: a data rectangle mapped to a pixel canvas, "nice" tick
-values (1, 2, 5 x 10^k), a title, axis labels (the y label rotated), and a legend of the
-series drawn. The three figures of ``geograph eval --plots``:
+The figures of ``geograph eval --plots``:
 
-- ``error_histogram``: geo-localisation errors (metres) of the matched objects;
+- ``error_histogram``: geo-localisation errors (metres) of the matched objects, with each
+  series' median as a vertical line;
 - ``pr_curves``: precision against recall, one curve per label;
 - ``error_map``: true and predicted objects in a local east/north frame (metres, equal
-  scale) with an error vector from each matched prediction to its true object.
+  scale) with an error vector from each matched prediction to its true object;
+- ``objects_per_true``: how many predicted objects hold the detections of each true
+  object (1 is ideal; more: duplicates), a bar per method.
 
-Every PNG is encoded in memory and written to a temporary file beside the target, then
-renamed, so an interrupted run never leaves half an image.
+``training_curves`` draws ``RUN/curves.png`` from a run's log rows (``train`` writes it
+after every run): the training losses and the validation metrics per epoch.
+
+Every figure is its own ``matplotlib.figure.Figure`` (never pyplot's global state, so
+figures from threads or a long process do not leak), saved to memory and written to a
+temporary file beside the target, then renamed: an interrupted run never leaves half an
+image.
 """
 
 from __future__ import annotations
 
+import io
 import math
 import os
 import tempfile
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
-import cv2
 import numpy as np
 
 from geograph_cli.errors import RunError
 from geograph_cli.files import apply_umask
 from geograph_cli.geometry import LocalFrame
 
-Colour = tuple[int, int, int]  # BGR
-WHITE: Colour = (255, 255, 255)
-BLACK: Colour = (0, 0, 0)
-GRID: Colour = (225, 225, 225)
-# A colour-blind-safe palette (Okabe-Ito), BGR.
-PALETTE: tuple[Colour, ...] = ((178, 114, 0), (0, 94, 213), (115, 158, 0), (167, 121, 204),
-                               (0, 159, 230), (233, 180, 86), (66, 228, 240))
-FONT = cv2.FONT_HERSHEY_SIMPLEX
+# A colour-blind-safe palette (Okabe-Ito), as hex.
+PALETTE = ("#0072b2", "#d55e00", "#009e73", "#cc79a7", "#e69f00", "#56b4e9", "#f0e442")
+SIZE_IN = (9.0, 6.2)  # figure size in inches; at DPI 100: 900 x 620 pixels
+DPI = 100
 
 
-def nice_ticks(lo: float, hi: float, target: int = 6) -> np.ndarray:
-    """Tick values in [lo, hi] on a 1/2/5 x 10^k step, about ``target`` of them."""
-    if not (math.isfinite(lo) and math.isfinite(hi)) or hi <= lo:
-        return np.array([lo])
-    raw = (hi - lo) / max(target, 1)
-    power = 10.0 ** math.floor(math.log10(raw))
-    # The 1/2/5 step whose tick count comes closest to the target.
-    step = min((m * power for m in (1.0, 2.0, 5.0, 10.0)),
-               key=lambda s: abs((hi - lo) / s - target))
-    first = math.ceil(lo / step - 1e-9) * step
-    ticks = np.arange(first, hi + step * 1e-9, step)
-    return np.round(ticks / step) * step
+def new_figure(size_in: tuple[float, float] = SIZE_IN) -> tuple[Any, Any]:
+    """A (Figure, Axes) pair on the Agg canvas, independent of pyplot."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=size_in, dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.grid(True, color="#e4e4e4", linewidth=0.8)
+    ax.set_axisbelow(True)
+    return fig, ax
 
 
-def _tick_label(value: float, step: float) -> str:
-    decimals = max(0, -int(math.floor(math.log10(step)))) if step > 0 else 0
-    return f"{value:.{decimals}f}"
-
-
-def padded_range(values: np.ndarray, pad: float = 0.05, min_span: float = 1.0
-                 ) -> tuple[float, float]:
-    """(lo, hi) around finite values with a margin; (0, min_span) for none."""
-    v = np.asarray(values, dtype=float)
-    v = v[np.isfinite(v)]
-    if len(v) == 0:
-        return 0.0, min_span
-    lo, hi = float(v.min()), float(v.max())
-    span = max(hi - lo, min_span)
-    mid = (lo + hi) / 2.0
-    return mid - span * (0.5 + pad), mid + span * (0.5 + pad)
-
-
-@dataclass
-class _LegendEntry:
-    label: str
-    colour: Colour
-    kind: str  # 'line', 'marker', 'box'
-    marker: int = cv2.MARKER_CROSS
-
-
-@dataclass
-class Figure:
-    """A chart of width x height pixels over the data box xlim x ylim.
-
-    equal_aspect widens one of the limits so that a metre is as long on both axes.
-    """
-
-    title: str
-    xlabel: str
-    ylabel: str
-    xlim: tuple[float, float]
-    ylim: tuple[float, float]
-    width: int = 900
-    height: int = 620
-    equal_aspect: bool = False
-    margins: tuple[int, int, int, int] = (90, 30, 60, 70)  # left, right, top, bottom
-    legend: list[_LegendEntry] = field(default_factory=list)
-
-    def __post_init__(self) -> None:
-        self.canvas = np.full((self.height, self.width, 3), WHITE, dtype=np.uint8)
-        left, right, top, bottom = self.margins
-        self.box = (left, top, self.width - right, self.height - bottom)
-        if self.equal_aspect:
-            self._equalise()
-
-    def _equalise(self) -> None:
-        x0, y0, x1, y1 = self.box
-        sx = (self.xlim[1] - self.xlim[0]) / (x1 - x0)
-        sy = (self.ylim[1] - self.ylim[0]) / (y1 - y0)
-        scale = max(sx, sy)
-        cx, cy = sum(self.xlim) / 2.0, sum(self.ylim) / 2.0
-        self.xlim = (cx - scale * (x1 - x0) / 2.0, cx + scale * (x1 - x0) / 2.0)
-        self.ylim = (cy - scale * (y1 - y0) / 2.0, cy + scale * (y1 - y0) / 2.0)
-
-    def to_px(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        """Data (n,) x, y -> (n, 2) int pixel coordinates (y up on screen)."""
-        x0, y0, x1, y1 = self.box
-        px = x0 + (np.asarray(x, dtype=float) - self.xlim[0]) / (self.xlim[1] - self.xlim[0]) \
-            * (x1 - x0)
-        py = y1 - (np.asarray(y, dtype=float) - self.ylim[0]) / (self.ylim[1] - self.ylim[0]) \
-            * (y1 - y0)
-        return np.column_stack([px, py]).round().astype(np.int32)
-
-    # --- frame ---------------------------------------------------------------------------
-    def _text(self, text: str, org: tuple[int, int], scale: float = 0.5,
-              colour: Colour = BLACK, thickness: int = 1, anchor: str = "left") -> None:
-        (w, h), _ = cv2.getTextSize(text, FONT, scale, thickness)
-        x, y = org
-        if anchor == "centre":
-            x -= w // 2
-        elif anchor == "right":
-            x -= w
-        cv2.putText(self.canvas, text, (int(x), int(y + h // 2)), FONT, scale, colour,
-                    thickness, cv2.LINE_AA)
-
-    def _ylabel(self) -> None:
-        (w, h), base = cv2.getTextSize(self.ylabel, FONT, 0.55, 1)
-        strip = np.full((h + base + 4, w + 4, 3), WHITE, dtype=np.uint8)
-        cv2.putText(strip, self.ylabel, (2, h + 2), FONT, 0.55, BLACK, 1, cv2.LINE_AA)
-        strip = cv2.rotate(strip, cv2.ROTATE_90_COUNTERCLOCKWISE)
-        x0, y0, _, y1 = self.box
-        top = max(0, (y0 + y1) // 2 - strip.shape[0] // 2)
-        top = min(top, self.height - strip.shape[0])
-        self.canvas[top:top + strip.shape[0], 8:8 + strip.shape[1]] = strip
-
-    def _axes(self) -> None:
-        x0, y0, x1, y1 = self.box
-        xt, yt = nice_ticks(*self.xlim), nice_ticks(*self.ylim)
-        xs = float(np.diff(xt).min()) if len(xt) > 1 else 1.0
-        ys = float(np.diff(yt).min()) if len(yt) > 1 else 1.0
-        for v in xt:
-            px = int(self.to_px(np.array([v]), np.array([self.ylim[0]]))[0, 0])
-            cv2.line(self.canvas, (px, y0), (px, y1), GRID, 1)
-            cv2.line(self.canvas, (px, y1), (px, y1 + 5), BLACK, 1)
-            self._text(_tick_label(v, xs), (px, y1 + 16), 0.45, anchor="centre")
-        for v in yt:
-            py = int(self.to_px(np.array([self.xlim[0]]), np.array([v]))[0, 1])
-            cv2.line(self.canvas, (x0, py), (x1, py), GRID, 1)
-            cv2.line(self.canvas, (x0 - 5, py), (x0, py), BLACK, 1)
-            self._text(_tick_label(v, ys), (x0 - 8, py), 0.45, anchor="right")
-        cv2.rectangle(self.canvas, (x0, y0), (x1, y1), BLACK, 1)
-        self._text(self.title, ((x0 + x1) // 2, y0 // 2), 0.65, thickness=2, anchor="centre")
-        self._text(self.xlabel, ((x0 + x1) // 2, self.height - 24), 0.55, anchor="centre")
-        self._ylabel()
-
-    def _draw_legend(self) -> None:
-        if not self.legend:
-            return
-        _, y0, x1, _ = self.box
-        widths = [cv2.getTextSize(e.label, FONT, 0.5, 1)[0][0] for e in self.legend]
-        row, pad = 22, 8
-        w = max(widths) + 3 * pad + 28
-        h = row * len(self.legend) + pad
-        left, top = x1 - w - 10, y0 + 10
-        cv2.rectangle(self.canvas, (left, top), (left + w, top + h), WHITE, -1)
-        cv2.rectangle(self.canvas, (left, top), (left + w, top + h), (150, 150, 150), 1)
-        for i, e in enumerate(self.legend):
-            cy = top + pad + row * i + row // 2 - 4
-            sx = left + pad
-            if e.kind == "line":
-                cv2.line(self.canvas, (sx, cy), (sx + 28, cy), e.colour, 2, cv2.LINE_AA)
-            elif e.kind == "box":
-                cv2.rectangle(self.canvas, (sx + 6, cy - 6), (sx + 22, cy + 6), e.colour, -1)
-            else:
-                cv2.drawMarker(self.canvas, (sx + 14, cy), e.colour, e.marker, 12, 2)
-            self._text(e.label, (sx + 28 + pad, cy), 0.5)
-
-    # --- series --------------------------------------------------------------------------
-    def line(self, x: np.ndarray, y: np.ndarray, colour: Colour, label: str | None,
-             thickness: int = 2) -> None:
-        """A polyline through (x, y) (n,) data points, skipping non-finite ones."""
-        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-        ok = np.isfinite(x) & np.isfinite(y)
-        if ok.sum() >= 2:
-            pts = self.to_px(x[ok], y[ok])
-            cv2.polylines(self.canvas, [pts.reshape(-1, 1, 2)], False, colour, thickness,
-                          cv2.LINE_AA)
-        elif ok.sum() == 1:
-            cv2.circle(self.canvas, tuple(int(v) for v in self.to_px(x[ok], y[ok])[0]), 3,
-                       colour, -1)
-        if label:
-            self.legend.append(_LegendEntry(label, colour, "line"))
-
-    def vline(self, x: float, colour: Colour, label: str | None) -> None:
-        """A vertical line across the data box at x."""
-        self.line(np.array([x, x]), np.array(self.ylim), colour, label, 1)
-
-    def markers(self, x: np.ndarray, y: np.ndarray, colour: Colour, label: str | None,
-                marker: int = cv2.MARKER_CROSS, size: int = 10) -> None:
-        """A marker at each finite (x, y) (n,) data point."""
-        x, y = np.asarray(x, dtype=float), np.asarray(y, dtype=float)
-        ok = np.isfinite(x) & np.isfinite(y)
-        for px, py in self.to_px(x[ok], y[ok]):
-            cv2.drawMarker(self.canvas, (int(px), int(py)), colour, marker, size, 2)
-        if label:
-            self.legend.append(_LegendEntry(label, colour, "marker", marker))
-
-    def segments(self, start: np.ndarray, end: np.ndarray, colour: Colour,
-                 label: str | None) -> None:
-        """Arrows from start (n, 2) to end (n, 2) data points."""
-        a, b = self.to_px(start[:, 0], start[:, 1]), self.to_px(end[:, 0], end[:, 1])
-        for p, q in zip(a, b, strict=True):
-            cv2.arrowedLine(self.canvas, (int(p[0]), int(p[1])), (int(q[0]), int(q[1])), colour,
-                            1, cv2.LINE_AA, tipLength=0.2)
-        if label:
-            self.legend.append(_LegendEntry(label, colour, "line"))
-
-    def bars(self, left: np.ndarray, width: float, counts: np.ndarray, colour: Colour,
-             label: str | None) -> None:
-        """Histogram bars from left (b,) to left + width with heights counts (b,)."""
-        for lo, c in zip(left, counts, strict=True):
-            hi = lo + width
-            if c <= 0:
-                continue
-            p = self.to_px(np.array([lo, hi]), np.array([0.0, c]))
-            cv2.rectangle(self.canvas, (int(p[0, 0]) + 1, int(p[1, 1])),
-                          (int(p[1, 0]) - 1, int(p[0, 1])), colour, -1)
-        if label:
-            self.legend.append(_LegendEntry(label, colour, "box"))
-
-    def add_legend(self, label: str, colour: Colour, kind: str = "box") -> None:
-        """A legend entry without a series ('line', 'marker' or 'box')."""
-        self.legend.append(_LegendEntry(label, colour, kind))
-
-    def note(self, text: str) -> None:
-        """A line of text at the top left inside the data box."""
-        x0, y0, _, _ = self.box
-        self._text(text, (x0 + 10, y0 + 16), 0.5)
-
-    def render(self) -> np.ndarray:
-        """The finished image (H, W, 3) uint8 BGR: axes under the series, legend on top."""
-        drawn = self.canvas.copy()
-        self.canvas = np.full_like(drawn, 255)
-        self._axes()
-        x0, y0, x1, y1 = self.box
-        inside = drawn[y0 + 1:y1, x0 + 1:x1]
-        plain = np.all(inside == 255, axis=2)
-        region = self.canvas[y0 + 1:y1, x0 + 1:x1]
-        region[~plain] = inside[~plain]
-        self._draw_legend()
-        return self.canvas
-
-    def save(self, path: Path) -> Path:
-        """Write the PNG atomically; RunError if it cannot be written."""
-        return write_png(path, self.render())
-
-
-def write_png(path: Path, image: np.ndarray) -> Path:
-    """Encode image (H, W, 3) as PNG into path via a temporary file and a rename."""
+def save_figure(fig: Any, path: Path) -> Path:
+    """Render fig as PNG and write it atomically; RunError if it cannot be written."""
     path = Path(path)
-    ok, data = cv2.imencode(".png", image)
-    if not ok:
-        raise RunError(f"could not encode {path.name} as PNG")
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png", dpi=DPI)
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.tobytes())
-        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
-        os.replace(tmp, path)
+        try:
+            with os.fdopen(fd, "wb") as fh:
+                fh.write(buffer.getvalue())
+            apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
+            os.replace(tmp, path)
+        finally:
+            Path(tmp).unlink(missing_ok=True)
     except OSError as exc:
         raise RunError(f"could not write {path}: {exc.strerror or exc}") from exc
     return path
@@ -287,56 +77,63 @@ def write_png(path: Path, image: np.ndarray) -> Path:
 def error_histogram(errors_m: Mapping[str, np.ndarray], path: Path,
                     title: str = "Geo-localisation error of matched objects",
                     bin_m: float | None = None) -> Path:
-    """Histogram of errors (metres) per label, bars side by side in each bin; errors above
-    the 99th percentile fall into the last bin."""
-    series = {k: np.asarray(v, dtype=float)[np.isfinite(v)] for k, v in errors_m.items()}
-    everything = np.concatenate([v for v in series.values()] + [np.zeros(0)])
-    top = float(np.percentile(everything, 99)) if len(everything) else 1.0
-    top = max(top, 1e-3)
-    width = bin_m if bin_m else float(nice_ticks(0.0, top, 12)[1])
+    """Histogram of errors (metres) per label, side by side in shared bins; errors above
+    the 99th percentile of all fall into the last bin; a series' median as a line."""
+    series = {k: np.asarray(v, dtype=float)[np.isfinite(np.asarray(v, dtype=float))]
+              for k, v in errors_m.items()}
+    everything = np.concatenate([*series.values(), np.zeros(0)])
+    top = max(float(np.percentile(everything, 99)) if len(everything) else 1.0, 1e-3)
+    from matplotlib.ticker import MaxNLocator
+
+    width = bin_m or float(MaxNLocator(nbins=12, steps=[1, 2, 5, 10]).tick_values(0, top)[1])
     edges = np.arange(0.0, top + width, width)
     if len(edges) < 2:
         edges = np.array([0.0, width])
-    counts = {k: np.histogram(np.clip(v, 0, edges[-1] - 1e-9), edges)[0]
-              for k, v in series.items()}
-    peak = max([int(c.max()) for c in counts.values() if len(c)] + [1])
-    fig = Figure(title, "error (m)", "objects", (0.0, float(edges[-1])), (0.0, peak * 1.15))
-    k = max(len(series), 1)
-    for i, (label, c) in enumerate(counts.items()):
-        lo = edges[:-1] + width * i / k
-        colour = PALETTE[i % len(PALETTE)]
-        v = series[label]
-        text = (f"{label}: n={len(v)}, mean {v.mean():.2f} m, median {np.median(v):.2f} m"
-                if len(v) else f"{label}: no matched object")
-        fig.bars(lo, width / k, c, colour, None)
-        fig.add_legend(text, colour)
-        if len(v):
-            # A darker shade of the series colour, so the line shows over its own bars.
-            fig.vline(float(np.median(v)), tuple(int(c * 0.45) for c in colour), None)
-    if any(len(v) for v in series.values()):
-        fig.add_legend("median (vertical line)", (60, 60, 60), "line")
-    return fig.save(path)
+    fig, ax = new_figure()
+    data = [np.clip(v, 0, edges[-1] - 1e-9) for v in series.values()]
+    colours = [PALETTE[i % len(PALETTE)] for i in range(len(series))]
+    labels = [f"{k}: n={len(v)}, mean {v.mean():.2f} m, median {np.median(v):.2f} m"
+              if len(v) else f"{k}: no matched object" for k, v in series.items()]
+    if any(len(d) for d in data):
+        ax.hist([d for d in data], bins=edges, color=colours, label=labels, rwidth=0.9)
+        for v, colour in zip(series.values(), colours, strict=True):
+            if len(v):
+                ax.axvline(float(np.median(v)), color=colour, linestyle="--", linewidth=1.2)
+        ax.plot([], [], color="#444444", linestyle="--", label="median")
+    else:
+        for label, colour in zip(labels, colours, strict=True):
+            ax.bar([], [], color=colour, label=label)
+    ax.set_xlim(0.0, float(edges[-1]))
+    ax.set(title=title, xlabel="error (m)", ylabel="objects")
+    ax.yaxis.set_major_locator(MaxNLocator(integer=True))
+    ax.legend(loc="upper right", fontsize=9)
+    return save_figure(fig, path)
 
 
 def pr_curves(curves: Mapping[str, tuple[np.ndarray, np.ndarray]], path: Path,
               title: str = "Precision / recall") -> Path:
     """Precision against recall; curves: label -> (recall (n,), precision (n,))."""
-    fig = Figure(title, "recall", "precision", (0.0, 1.02), (0.0, 1.05))
+    fig, ax = new_figure()
     for i, (label, (recall, precision)) in enumerate(curves.items()):
         recall, precision = np.asarray(recall, float), np.asarray(precision, float)
         # Start the staircase at recall 0 with the first precision, as AP integrates it.
         if len(recall):
             recall = np.concatenate([[0.0], recall])
             precision = np.concatenate([[precision[0]], precision])
-        fig.line(recall, precision, PALETTE[i % len(PALETTE)], label)
-    return fig.save(path)
+        ax.plot(recall, precision, color=PALETTE[i % len(PALETTE)], linewidth=2,
+                drawstyle="steps-post", label=label)
+    ax.set(title=title, xlabel="recall", ylabel="precision", xlim=(0.0, 1.02),
+           ylim=(0.0, 1.05))
+    if curves:
+        ax.legend(loc="lower left", fontsize=9)
+    return save_figure(fig, path)
 
 
 def error_map(true_lat: np.ndarray, true_lon: np.ndarray, pred_lat: np.ndarray,
               pred_lon: np.ndarray, pairs: np.ndarray, path: Path,
               true_difficult: np.ndarray | None = None,
               title: str = "Predicted vs true objects") -> Path:
-    """True (circles) and predicted (crosses) objects in metres east/north of their centre,
+    """True (squares) and predicted (crosses) objects in metres east/north of their centre,
     with an arrow from each matched prediction to its true object.
 
     true_* (T,), pred_* (P,) degrees; pairs (M, 2): (prediction index, true index).
@@ -346,24 +143,120 @@ def error_map(true_lat: np.ndarray, true_lon: np.ndarray, pred_lat: np.ndarray,
     frame = LocalFrame.around(lats, lons) if len(lats) else LocalFrame(0.0, 0.0)
     te, tn = (np.asarray(a, dtype=float).reshape(-1) for a in frame.to_local(true_lat, true_lon))
     pe, pn = (np.asarray(a, dtype=float).reshape(-1) for a in frame.to_local(pred_lat, pred_lon))
-    xlim = padded_range(np.concatenate([te, pe]), min_span=10.0)
-    ylim = padded_range(np.concatenate([tn, pn]), min_span=10.0)
-    fig = Figure(title, "east (m)", "north (m)", xlim, ylim, equal_aspect=True)
     difficult = (np.zeros(len(te), dtype=bool) if true_difficult is None
                  else np.asarray(true_difficult, dtype=bool).reshape(-1))
     pairs = np.asarray(pairs, dtype=int).reshape(-1, 2)
+    fig, ax = new_figure()
     n_easy = int((~difficult).sum())
-    fig.markers(te[~difficult], tn[~difficult], PALETTE[2], f"true object ({n_easy})",
-                cv2.MARKER_SQUARE, 9)
+    ax.scatter(te[~difficult], tn[~difficult], marker="s", s=36, facecolors="none",
+               edgecolors=PALETTE[2], linewidths=1.5, label=f"true object ({n_easy})")
     if difficult.any():
-        fig.markers(te[difficult], tn[difficult], (150, 150, 150),
-                    f"true, difficult ({int(difficult.sum())})", cv2.MARKER_SQUARE, 9)
-    fig.markers(pe, pn, PALETTE[1], f"predicted ({len(pe)})", cv2.MARKER_TILTED_CROSS, 10)
+        ax.scatter(te[difficult], tn[difficult], marker="s", s=36, facecolors="none",
+                   edgecolors="#999999", linewidths=1.5,
+                   label=f"true, difficult ({int(difficult.sum())})")
+    ax.scatter(pe, pn, marker="x", s=36, color=PALETTE[1], linewidths=1.5,
+               label=f"predicted ({len(pe)})")
     if len(pairs):
-        fig.segments(np.column_stack([pe[pairs[:, 0]], pn[pairs[:, 0]]]),
-                     np.column_stack([te[pairs[:, 1]], tn[pairs[:, 1]]]), BLACK,
-                     f"error vector ({len(pairs)})")
-    return fig.save(path)
+        start = np.column_stack([pe[pairs[:, 0]], pn[pairs[:, 0]]])
+        end = np.column_stack([te[pairs[:, 1]], tn[pairs[:, 1]]])
+        ax.quiver(start[:, 0], start[:, 1], *(end - start).T, angles="xy", scale_units="xy",
+                  scale=1.0, width=0.0025, color="black")
+        ax.plot([], [], color="black", label=f"error vector ({len(pairs)})")
+    everything_e, everything_n = np.concatenate([te, pe]), np.concatenate([tn, pn])
+    if len(everything_e) == 0 or np.ptp(everything_e) + np.ptp(everything_n) < 1.0:
+        centre_e = float(everything_e.mean()) if len(everything_e) else 0.0
+        centre_n = float(everything_n.mean()) if len(everything_n) else 0.0
+        ax.set_xlim(centre_e - 5, centre_e + 5)
+        ax.set_ylim(centre_n - 5, centre_n + 5)
+    ax.set_aspect("equal", adjustable="datalim")  # a metre is as long east as north
+    ax.set(title=title, xlabel="east (m)", ylabel="north (m)")
+    ax.legend(loc="upper right", fontsize=9)
+    return save_figure(fig, path)
+
+
+def objects_per_true(counts: Mapping[str, np.ndarray], path: Path,
+                     title: str = "Predicted objects per true object") -> Path:
+    """Bars of how many true objects are split into 0, 1, 2, ... predicted objects, one
+    series per label; counts: label -> (T,) predicted objects of each true object."""
+    series = {k: np.asarray(v, dtype=int).reshape(-1) for k, v in counts.items()}
+    top = max([int(v.max()) for v in series.values() if len(v)] + [1])
+    values = np.arange(0, top + 1)
+    fig, ax = new_figure()
+    k = max(len(series), 1)
+    width = 0.8 / k
+    for i, (label, v) in enumerate(series.items()):
+        tally = np.bincount(v, minlength=len(values))[:len(values)] if len(v) else \
+            np.zeros(len(values), dtype=int)
+        mean = f"{v.mean():.2f}" if len(v) else "n/a"
+        ax.bar(values + (i - (k - 1) / 2) * width, tally, width=width,
+               color=PALETTE[i % len(PALETTE)], label=f"{label} (mean {mean})")
+    ax.set_xticks(values)
+    ax.set(title=title, xlabel="predicted objects holding its detections (1 is ideal)",
+           ylabel="true objects")
+    if series:
+        ax.legend(loc="upper right", fontsize=9)
+    return save_figure(fig, path)
+
+
+# Log columns drawn by training_curves: (panel title, [(column, label)]).
+CURVE_PANELS: tuple[tuple[str, tuple[tuple[str, str], ...]], ...] = (
+    ("training loss", (("train_total", "total"), ("train_det", "detection"),
+                       ("train_det_cls", "class"), ("train_det_box", "box"),
+                       ("train_reid", "re-ID"), ("train_geo", "geo"))),
+    ("validation: detection and grouping", (("val_det_map", "detection mAP@0.5"),
+                                            ("val_reid_map", "re-ID mAP"),
+                                            ("val_edge_f1", "edge F1"),
+                                            ("val_cluster_f1", "group F1"))),
+    ("validation: geo error (m)", (("val_geo_mae_m", "mean"), ("val_geo_median_m", "median"),
+                                   ("val_geo_p90_m", "p90"))),
+)
+
+
+def _number(value: Any) -> float:
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        return math.nan
+    return number if math.isfinite(number) else math.nan
+
+
+def training_curves(rows: Sequence[Mapping[str, Any]], path: Path,
+                    title: str = "Training curves") -> Path:
+    """The losses and validation metrics of a run's log rows (one per epoch) against the
+    epoch, in up to three panels; a panel none of whose columns has a number is left out.
+    Raises ValueError for no rows."""
+    if not rows:
+        raise ValueError("no log rows to draw")
+    epochs = np.array([_number(r.get("epoch", i + 1)) for i, r in enumerate(rows)])
+    panels = []
+    for name, columns in CURVE_PANELS:
+        lines = [(label, np.array([_number(r.get(col)) for r in rows]))
+                 for col, label in columns]
+        lines = [(label, y) for label, y in lines if np.isfinite(y).any()]
+        if lines:
+            panels.append((name, lines))
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+    from matplotlib.ticker import MaxNLocator
+
+    n = max(len(panels), 1)
+    fig = Figure(figsize=(5.0 * n, 4.2), dpi=DPI, layout="constrained")
+    FigureCanvasAgg(fig)
+    axes = fig.subplots(1, n, squeeze=False)[0]
+    for ax, (name, lines) in zip(axes, panels, strict=False):
+        for i, (label, y) in enumerate(lines):
+            ok = np.isfinite(y) & np.isfinite(epochs)
+            ax.plot(epochs[ok], y[ok], marker="o", markersize=3, linewidth=1.6,
+                    color=PALETTE[i % len(PALETTE)], label=label)
+        ax.set(title=name, xlabel="epoch")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.grid(True, color="#e4e4e4", linewidth=0.8)
+        ax.legend(fontsize=8)
+    if not panels:
+        axes[0].text(0.5, 0.5, "no numeric columns in the log", ha="center",
+                     transform=axes[0].transAxes)
+    fig.suptitle(title)
+    return save_figure(fig, path)
 
 
 def matched_pairs(pred_true: np.ndarray, status: np.ndarray, include: Sequence[int] = (1,)

@@ -129,6 +129,26 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                  "train": cfg.to_dict(), "classes": classes, "data": str(job.data)}, indent=2))
         note(f"training stage '{job.train.stage}' on {len(train_set)} scenes "
              f"({len(val_set)} for validation) on {dev}")
-        return trainer.fit()
+        result = trainer.fit()
+        if ctx.is_main:
+            write_curves(trainer.log.rows(), job.out / CURVES_NAME, warn)
+        return result
     finally:
         close_distributed()
+
+
+CURVES_NAME = "curves.png"
+
+
+def write_curves(rows: list[dict[str, Any]], path: Path, warn: Say = print) -> Path | None:
+    """RUN/curves.png from the run's log rows (export.plots.training_curves); a figure
+    that cannot be drawn or written is a warning, never a failed run. None: not written."""
+    from geograph_cli.export.plots import training_curves
+
+    if not rows:
+        return None
+    try:
+        return training_curves(rows, path, f"Training curves of {path.parent.name}")
+    except (RunError, ValueError) as exc:
+        warn(f"{path}: training curves not drawn: {exc}")
+        return None

@@ -130,9 +130,10 @@ def find_photo(image_path: str | None, image_id: str | None, map_dir: Path,
     return next((p for p in candidates if p.is_file()), None)
 
 
-def crop_thumbnail(rgb: np.ndarray, box: np.ndarray, height: int, quality: int = 80) -> str:
+def crop_thumbnail(rgb: np.ndarray, box: np.ndarray, height: int, quality: int = 80
+                   ) -> tuple[str, int]:
     """A box (x0, y0, x1, y1 image pixels) of an (H, W, 3) RGB image, padded by 15 %,
-    scaled to height pixels (width capped at 3 x height), as base64 JPEG."""
+    scaled to height pixels (width capped at 3 x height): (base64 JPEG, width pixels)."""
     import cv2
 
     h, w = rgb.shape[:2]
@@ -148,12 +149,13 @@ def crop_thumbnail(rgb: np.ndarray, box: np.ndarray, height: int, quality: int =
                             [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise DataError("could not encode a thumbnail")
-    return base64.b64encode(data.tobytes()).decode("ascii")
+    return base64.b64encode(data.tobytes()).decode("ascii"), width
 
 
 def object_thumbnails(detections: Any, map_dir: Path, options: ViewOptions,
                       missing: dict[str, str]) -> dict[int, list[dict[str, str]]]:
-    """object id -> [{image, jpeg (base64)}] of its best-scoring detections; each photo
+    """object id -> [{image, jpeg (base64), width, height (px)}] of its best-scoring
+    detections; each photo
     is decoded once. missing collects the photos not found or unreadable."""
     from geograph_cli.data.images import read_image_rgb
 
@@ -181,8 +183,11 @@ def object_thumbnails(detections: Any, map_dir: Path, options: ViewOptions,
             missing[str(photo)] = exc.reason
             continue
         for object_id, image, box in items:
+            jpeg, width = crop_thumbnail(rgb, box, options.thumb_height)
+            # The size goes with it: the popup is laid out before the image decodes.
             thumbs.setdefault(object_id, []).append(
-                {"image": image, "jpeg": crop_thumbnail(rgb, box, options.thumb_height)})
+                {"image": image, "jpeg": jpeg, "width": width,
+                 "height": options.thumb_height})
     return thumbs
 
 

@@ -20,9 +20,9 @@ def view_command(
     out: Path = typer.Option(None, "--out", "-o",
                              help="HTML page to write (default: MAP with .html)."),
     tiles: str = typer.Option(None, "--tiles",
-                              help="Basemap tile URL template, e.g. "
-                                   "https://tile.openstreetmap.org/{z}/{x}/{y}.png (default: "
-                                   "none; the page then loads nothing from the network)."),
+                              help="Basemap: an XYZ tile URL template, zoom, x and y in "
+                                   "braces, as in README (default: none; the page then loads "
+                                   "nothing from the network)."),
     attribution: str = typer.Option(None, "--attribution",
                                     help="Credit line of the basemap (default: its host)."),
     thumbnails: int = typer.Option(3, "--thumbnails",
@@ -64,6 +64,5 @@ def view_command(
 def register(app: typer.Typer) -> None:
     app.command(
         "view", help=view_command.__doc__,
-        epilog="Example: geograph view trees.gpkg -o trees.html  |  geograph view trees.gpkg "
-               "--tiles 'https://tile.openstreetmap.org/{z}/{x}/{y}.png'",
+        epilog="Example: geograph view trees.gpkg -o trees.html --images photos/",
     )(view_command)
