@@ -43,7 +43,7 @@ def test_tiny_demo_writes_every_artefact(cli, tmp_path) -> None:
     assert {"geometry", "appearance", "ours"} <= set(payload["model"]["methods"])
     assert [t["max_dist_m"] for t in payload["haversine"]["thresholds"]] == [2.0, 4.0, 8.0]
     pngs = sorted(p.name for p in (out / "plots").glob("*.png"))
-    assert len(pngs) == 6, pngs
+    assert len(pngs) == 7, pngs
     for name in pngs:
         assert cv2.imread(str(out / "plots" / name)) is not None, name
         assert name in res.stdout

@@ -217,3 +217,14 @@ def test_page_renders_markers_without_errors_in_headless_chromium(tmp_path: Path
     assert _pixels(image, RAY_HEX, tol=12) == 0
     res = run_chromium(tmp_path / "profile4", url + "#object=0", f"--screenshot={shot}")
     assert _pixels(cv2.imread(str(shot)), RAY_HEX, tol=12) > 20  # the opened object's ray
+
+
+def test_tiles_are_the_only_thing_the_page_may_load(tmp_path: Path) -> None:
+    path = write_map(tmp_path, None)
+    view_map(path, tmp_path / "m.html",
+             ViewOptions(tiles="https://{s}.tile.example.org/{z}/{x}/{y}.png",
+                         attribution="© Example", thumbnails=0))
+    html = (tmp_path / "m.html").read_text()
+    policy = re.search(r'Content-Security-Policy" content="([^"]+)"', html).group(1)
+    assert "img-src data: https://*.tile.example.org" in policy
+    assert "https://{s}.tile.example.org/{z}/{x}/{y}.png" in html and " Example" in html

@@ -162,6 +162,7 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
     from geograph_cli.model.config import detector_preset
     from geograph_cli.model.geograph import GeoGraphConfig
     from geograph_cli.training.loop import TrainConfig, Trainer, seed_everything
+    from geograph_cli.training.run import CURVES_NAME, write_curves
     from geograph_cli.training.samples import AugmentConfig
     from geograph_cli.training.tasks import DetectorTask, GeoGraphTask
 
@@ -207,6 +208,7 @@ def train_model(data: Path, run: Path, cfg: DemoConfig, log: Log) -> dict[str, A
          "train": joint_cfg.to_dict(), "classes": dataset.classes, "data": str(data),
          "init_detector": str(run / "detector")}, indent=2))
     result = trainer.fit()
+    write_curves(trainer.log.rows(), run / CURVES_NAME, log)  # the end-to-end stage
     scenes_used = recalibrate_batchnorm(task.model, scenes("train", AugmentConfig.off()),
                                         cfg.bn_recalibration_scenes)
     log(f"recalibrated BatchNorm statistics on {scenes_used} training scenes")
