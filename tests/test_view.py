@@ -188,8 +188,12 @@ def test_page_renders_markers_without_errors_in_headless_chromium(tmp_path: Path
     page = tmp_path / "m.html"
     view_map(path, page)
     url = page.resolve().as_uri()
-    dom = run_chromium(tmp_path / "profile1", url, "--dump-dom")
+    dom = run_chromium(tmp_path / "profile1", url, "--dump-dom", "--enable-logging=stderr",
+                       "--v=0")
     assert dom.returncode == 0, dom.stderr[-2000:]
+    # Chromium logs every console message (errors, failed loads, warnings) as CONSOLE.
+    console = [line for line in dom.stderr.splitlines() if ":CONSOLE" in line]
+    assert console == [], console
     body = re.search(r"</head>\s*<body[^>]*>", dom.stdout).group(0)
     # The page's own report: the data went onto the map; no script error, no blocked load.
     assert 'data-gg-ready="3 objects, 3 cameras"' in body, body
@@ -199,7 +203,9 @@ def test_page_renders_markers_without_errors_in_headless_chromium(tmp_path: Path
     assert not re.search(r'<path[^>]*class="[^"]*gg-ray', dom.stdout)  # on a click only
 
     # Opened on object 0: its popup with the crop and its ray are drawn.
-    opened = run_chromium(tmp_path / "profile2", url + "#object=0", "--dump-dom")
+    opened = run_chromium(tmp_path / "profile2", url + "#object=0", "--dump-dom",
+                          "--enable-logging=stderr", "--v=0")
+    assert [line for line in opened.stderr.splitlines() if ":CONSOLE" in line] == []
     assert len(re.findall(r'<path[^>]*class="[^"]*gg-ray', opened.stdout)) == 1
     assert 'class="gg-thumb"' in opened.stdout
     assert "data-gg-errors" not in re.search(r"</head>\s*<body[^>]*>", opened.stdout).group(0)
@@ -228,3 +234,19 @@ def test_tiles_are_the_only_thing_the_page_may_load(tmp_path: Path) -> None:
     policy = re.search(r'Content-Security-Policy" content="([^"]+)"', html).group(1)
     assert "img-src data: https://*.tile.example.org" in policy
     assert "https://{s}.tile.example.org/{z}/{x}/{y}.png" in html and " Example" in html
+
+
+@pytest.mark.skipif(chromium() is None,
+                    reason="Chromium not found (Debian: apt-get install chromium)")
+def test_the_browser_check_sees_errors_and_outside_loads(tmp_path: Path) -> None:
+    # The same page with a script error and an image from the network: both are caught.
+    view_map(write_map(tmp_path, None), tmp_path / "m.html", ViewOptions(thumbnails=0))
+    html = (tmp_path / "m.html").read_text()
+    broken = html.replace("</body>", '<img src="https://example.org/x.png">'
+                          "<script>notDefined();</script></body>", 1)
+    (tmp_path / "broken.html").write_text(broken)
+    dom = run_chromium(tmp_path / "profile", (tmp_path / "broken.html").resolve().as_uri(),
+                       "--dump-dom", "--enable-logging=stderr", "--v=0")
+    body = re.search(r"</head>\s*<body[^>]*>", dom.stdout).group(0)
+    assert "notDefined" in body and "blocked: https://example.org" in body, body
+    assert any(":CONSOLE" in line for line in dom.stderr.splitlines())

@@ -88,6 +88,11 @@ _GUARD = """<script>
   }
   window.addEventListener("error", function (e) { note("error: " + (e.message || e.type)); },
                           true);
+  var consoleError = console.error;
+  console.error = function () {
+    note("console: " + Array.prototype.join.call(arguments, " "));
+    return consoleError.apply(console, arguments);
+  };
   document.addEventListener("securitypolicyviolation", function (e) {
     note("blocked: " + e.blockedURI + " (" + e.violatedDirective + ")"); });
 })();
