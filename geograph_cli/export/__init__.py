@@ -1,4 +1,5 @@
-"""Map output: vector layers (GeoPackage, GeoJSON) in EPSG:4326, written atomically."""
+"""Output: map layers by suffix (vector), QGIS styles (qgis), the HTML page (html), figures
+(plots), pictures (viz); everything written atomically, layers in EPSG:4326."""
 
 from geograph_cli.export.vector import (
     cameras_layer,
