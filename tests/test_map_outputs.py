@@ -58,7 +58,8 @@ def test_meta_table_records_version_model_options_and_command(mapped: Path, city
     assert options["edge_thr"] is not None  # resolved to the model's
     assert meta["source"] == str(city.resolve())
     assert meta["created"][:2] == "20" and "T" in meta["created"]
-    assert "map" in meta["command_line"]
+    assert meta["command_line"].startswith("geograph map ")  # as given, not pytest's argv
+    assert "--score-thr 0.005" in meta["command_line"]
 
 
 def test_layer_styles_follow_the_qgis_convention(mapped: Path) -> None:

@@ -17,6 +17,7 @@ from typer.exceptions import TyperException
 
 from geograph_cli import __version__
 from geograph_cli.cli import commands
+from geograph_cli.cli.invocation import set_command_line
 from geograph_cli.errors import GeoGraphError
 
 # The order commands are listed in `geograph --help`: the order of the workflow.
@@ -74,6 +75,7 @@ def run(argv: Sequence[str] | None = None) -> None:
     args = list(sys.argv[1:] if argv is None else argv)
     where = _command_path(args)
     try:
+        set_command_line(args)  # for the provenance a command records (map's meta)
         result = app(args=args, prog_name="geograph", standalone_mode=False)
     except TyperException as exc:
         # Typer's own parse errors (exit code 2) and typer.BadParameter from a command.

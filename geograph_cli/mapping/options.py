@@ -54,6 +54,8 @@ class MapOptions:
     Output: all_layers (GeoJSON: a file per layer), viz (a folder of scene pictures),
     resume (continue OUT.partial/), overwrite.
     max_pixels: images whose header claims more pixels are skipped and counted.
+    command_line: the command that asked for the run, recorded in the map (None: this
+    process's arguments).
     """
 
     batch_size: int = 4
@@ -90,6 +92,7 @@ class MapOptions:
     resume: bool = False
     overwrite: bool = False
     max_pixels: int = DEFAULT_MAX_PIXELS
+    command_line: str | None = None  # provenance only (the map's meta table)
 
     def for_model(self, config: GeoGraphConfig | None = None) -> MapOptions:
         """These options with edge_thr and cluster that were left None set to the model's

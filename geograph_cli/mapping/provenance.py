@@ -34,19 +34,18 @@ def file_sha256(path: Path, block: int = 1 << 20) -> str:
 
 
 def map_provenance(src: Path, model_path: Path, options: MapOptions, classes: list[str],
-                   argv: list[str] | None = None, now: datetime | None = None
-                   ) -> dict[str, str]:
-    """The ``meta`` rows of a map (see the module notes); argv: the command line (None:
-    this process's)."""
+                   now: datetime | None = None) -> dict[str, str]:
+    """The ``meta`` rows of a map (see the module notes); the command line is
+    options.command_line, else this process's arguments."""
     settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v)
-                                for k, v in asdict(options).items()}
-    argv = sys.argv if argv is None else argv
+                                for k, v in asdict(options).items() if k != "command_line"}
+    command = options.command_line or " ".join(shlex.quote(a) for a in sys.argv)
     return {
         "format_version": MAP_FORMAT_VERSION,
         "created_by": f"geograph {__version__}",
         "geograph_version": __version__,
         "created": (now or datetime.now(timezone.utc)).isoformat(timespec="seconds"),
-        "command_line": " ".join(shlex.quote(a) for a in argv),
+        "command_line": command,
         "source": str(Path(src).resolve()),
         "model": str(Path(model_path).resolve()),
         "model_sha256": file_sha256(model_path),

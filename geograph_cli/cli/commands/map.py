@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from geograph_cli.cli.console import info, stdout, warn
+from geograph_cli.cli.invocation import command_line
 from geograph_cli.cli.progress import ImageBar
 from geograph_cli.cli.tables import map_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
@@ -209,7 +210,8 @@ def map_command(
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
-        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
+        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
+        command_line=command_line())
     warnings = _Warnings()
 
     class Shown(MapProgress):
