@@ -94,7 +94,7 @@ def test_detections_carry_an_image_path_qgis_can_open(mapped: Path, city: Path) 
         assert Path(path).stem.startswith(str(image).split("/")[-1].split(".")[0])
 
 
-@pytest.mark.parametrize("suffix", [".fgb", ".kml"])  # .csv below; all in test_export
+@pytest.mark.parametrize("suffix", [".kml"])  # .csv below; every format in test_export
 def test_map_writes_each_format_by_suffix(cli, city: Path, mapped: Path, tmp_path: Path,
                                           suffix: str) -> None:
     out = tmp_path / f"trees{suffix}"
