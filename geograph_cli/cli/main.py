@@ -18,11 +18,13 @@ from typer.exceptions import TyperException
 
 from geograph_cli import __version__
 from geograph_cli.cli import commands, console
+from geograph_cli.cli.invocation import set_command_line
 from geograph_cli.cli.options import GeoCommand, GeoGroup
 from geograph_cli.errors import GeoGraphError
 
 # The order commands are listed in `geograph --help`: the order of the workflow.
-WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "triangulate", "demo")
+WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "view", "triangulate",
+                  "demo")
 
 
 
@@ -87,6 +89,7 @@ def run(argv: Sequence[str] | None = None) -> None:
     where = _command_path(args)
     console.set_verbosity(console.NORMAL)  # -q / -v hold for one command (tests run many)
     try:
+        set_command_line(args)  # for the provenance a command records (map's meta)
         result = app(args=args, prog_name="geograph", standalone_mode=False)
     except TyperException as exc:
         # Typer's own parse errors (exit code 2) and typer.BadParameter from a command.

@@ -7,6 +7,7 @@ from pathlib import Path
 import typer
 
 from geograph_cli.cli.console import detail, info, stdout, warn
+from geograph_cli.cli.invocation import command_line
 from geograph_cli.cli.options import (
     AmpOption,
     Association,
@@ -68,9 +69,9 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
             positive(name, value)
     if not merge_radius >= 0:
         raise UsageError(f"--merge-radius must not be negative (got {merge_radius})")
-    if out.suffix.lower() not in (".gpkg", ".geojson"):
-        raise UsageError(f"--out {out}: unsupported map format {out.suffix or '(none)'} "
-                         "(use .gpkg or .geojson)")
+    from geograph_cli.export.vector import check_suffix
+
+    check_suffix(out, "--out")
 
 
 def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -> None:
@@ -99,7 +100,8 @@ def map_command(
                                help="Run folder (best.pt / last.pt) or a .pt (default: the "
                                     "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt)."),
     out: Path = typer.Option(Path("map.gpkg"), "--out", "-o",
-                             help="Map file: .gpkg or .geojson."),
+                             help="Map file: .gpkg (every layer), or .geojson, .fgb, .csv or "
+                                  ".kml (objects; --all-layers: a file per layer)."),
     device: DeviceOption = "auto",
     amp: AmpOption = False,
     batch_size: int = typer.Option(4, "--batch-size", help="Images per detector batch."),
@@ -161,7 +163,8 @@ def map_command(
         help="evidence: detection score x views seen / expected x ray agreement; "
              "detections: the mean detection score."),
     all_layers: bool = typer.Option(False, "--all-layers",
-                                    help="GeoJSON: one file per layer beside OUT."),
+                                    help="Single-layer formats: one file per layer "
+                                         "(<stem>.<layer><suffix>)."),
     viz: Path = typer.Option(None, "--viz", help="Folder for one JPEG per scene with boxes "
                                                  "coloured by object."),
     resume: bool = typer.Option(False, "--resume", help="Continue an interrupted run."),
@@ -203,7 +206,8 @@ def map_command(
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
-        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels)
+        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
+        command_line=command_line())
     warnings = _Warnings()
     stages = Stages()
 
