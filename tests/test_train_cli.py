@@ -85,10 +85,12 @@ def test_association_stage_trains_the_gnn_on_a_frozen_detector(cli, tiny_data, t
     assert res.code == 0, res.stderr
     det = load_checkpoint(det_run / LAST_NAME)
     res = cli("train", "--stage", "association", "--data", tiny_data, "--out",
-              tmp_path / "assoc", "--max-steps", "2", "--init-detector", det_run, *TINY)
+              tmp_path / "assoc", "--max-steps", "2", "--init-detector", det_run,
+              "--calibrate-edges", *TINY)
     assert res.code == 0, res.stderr
     summary = json.loads(res.stdout)
-    assert {"train_reid", "train_geo", "val_cluster_f1"} <= set(summary["last"])
+    assert {"train_reid", "train_geo", "val_cluster_f1", "val_edge_logit_scale"} <= set(
+        summary["last"])
     assert "train_det" not in summary["last"]  # no detection loss is optimised
     ckpt = load_checkpoint(tmp_path / "assoc" / LAST_NAME)
     assert ckpt.model_kind == "geograph" and ckpt.step == 2

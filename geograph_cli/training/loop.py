@@ -68,6 +68,8 @@ class TrainConfig:
     train_split: str = "train"
     val_split: str = "val"
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    # Refit the GNN's edge calibration on val at every validation (training.calibration).
+    calibrate_edges: bool = False
 
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)

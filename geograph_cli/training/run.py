@@ -117,7 +117,8 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                           time_budget_s=cfg.time_budget_s, workers=cfg.workers)
             task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes,
                               load_weights=False, seed=saved.seed, stage=saved.stage,
-                              cache_outputs=not saved.augment.any())
+                              cache_outputs=not saved.augment.any(),
+                              calibrate_edges=saved.calibrate_edges)
             det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
         elif cfg.stage == "detector":
             task = DetectorTask(det_cfg, classes, job.weights)
@@ -128,9 +129,11 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             if cfg.stage == ASSOCIATION_STAGE:
                 # Unaugmented images give the same detector output every epoch: keep it.
                 task = AssociationTask(job.model, classes, job.weights, seed=cfg.seed,
-                                       cache_outputs=not cfg.augment.any())
+                                       cache_outputs=not cfg.augment.any(),
+                                       calibrate_edges=cfg.calibrate_edges)
             else:
-                task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed)
+                task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed,
+                                    calibrate_edges=cfg.calibrate_edges)
             if job.init_detector is not None:
                 source = resolve_checkpoint(job.init_detector)
                 task.init_detector(load_checkpoint(source), str(source))

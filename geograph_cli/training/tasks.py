@@ -123,9 +123,11 @@ class GeoGraphTask(_Task):
     best_metric = "det_cluster_mean"
 
     def __init__(self, config: GeoGraphConfig, classes: list[str], weights: str | None = None,
-                 load_weights: bool = True, seed: int = 0) -> None:
+                 load_weights: bool = True, seed: int = 0, calibrate_edges: bool = False
+                 ) -> None:
         self.config = config
         self.classes = classes
+        self.calibrate_edges = calibrate_edges
         self._model = GeoGraphModel(config)
         if load_weights:
             load_backbone_weights(self._model.detector, config.detector, weights)
@@ -152,9 +154,10 @@ class GeoGraphTask(_Task):
         self._model.config = config
 
     def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
-        """Detection mAP over the whole score range, as the paper reports it; then the edge
-        calibration refitted on these scenes (training.calibration) and re-ID, clustering
-        and geo error at the inference settings a map is made with, under it."""
+        """Detection mAP over the whole score range, as the paper reports it; re-ID,
+        clustering and geo error at the inference settings a map is made with; with
+        calibrate_edges, the edge calibration is refitted on these scenes first
+        (training.calibration) and those figures are under it."""
         decoder = DetectionDecoder(self.config.detector)
         det_evaluator = SceneEvaluator(self.config.detector.num_classes, self.classes)
         scenes: list[tuple[SceneBatch, list[Any]]] = []
@@ -164,10 +167,11 @@ class GeoGraphTask(_Task):
             add_detections(det_evaluator, batch, decoder(output))
             scenes.append((batch.without_images(), infer_scenes(self._model, batch,
                                                                 output=output)))
-        fit = fit_scene_edges(self._association(scenes).edges)
-        self.set_config(calibrated_config(self.config, fit))
-        scenes = [(batch, [self._recalibrated(batch, r, fit) for r in results])
-                  for batch, results in scenes]
+        if self.calibrate_edges:
+            fit = fit_scene_edges(self._association(scenes).edges)
+            self.set_config(calibrated_config(self.config, fit))
+            scenes = [(batch, [self._recalibrated(batch, r, fit) for r in results])
+                      for batch, results in scenes]
         metrics = det_evaluator.summary()
         association = self._association(scenes).summary()
         metrics.update({k: v for k, v in association.items() if not k.startswith("det_")})
@@ -246,9 +250,9 @@ class AssociationTask(GeoGraphTask):
     best_metric = "cluster_f1"
 
     def __init__(self, config: GeoGraphConfig, classes: list[str], weights: str | None = None,
-                 load_weights: bool = True, seed: int = 0, cache_outputs: bool = False
-                 ) -> None:
-        super().__init__(config, classes, weights, load_weights, seed)
+                 load_weights: bool = True, seed: int = 0, cache_outputs: bool = False,
+                 calibrate_edges: bool = False) -> None:
+        super().__init__(config, classes, weights, load_weights, seed, calibrate_edges)
         for p in self._model.detector.parameters():
             p.requires_grad_(False)
         self._loss = _AssociationLossModule(self._model, seed, cache_outputs)
@@ -268,15 +272,18 @@ def add_detections(evaluator: SceneEvaluator, batch: SceneBatch, detections: lis
 
 def build_task(kind: str, model_config: dict[str, Any], classes: list[str],
                weights: str | None = None, load_weights: bool = True, seed: int = 0,
-               stage: str = "all", cache_outputs: bool = False) -> DetectorTask | GeoGraphTask:
+               stage: str = "all", cache_outputs: bool = False, calibrate_edges: bool = False
+               ) -> DetectorTask | GeoGraphTask:
     """A task from a checkpoint's model kind and config dict (and its training stage;
-    cache_outputs: AssociationTask's, for unaugmented training)."""
+    cache_outputs: AssociationTask's, for unaugmented training; calibrate_edges: refit the
+    edge calibration at every validation)."""
     if kind == DETECTOR_KIND:
         return DetectorTask(DetectorConfig.from_dict(model_config), classes, weights,
                             load_weights)
     if kind == GEOGRAPH_KIND:
         config = GeoGraphConfig.from_dict(model_config)
         if stage == ASSOCIATION_STAGE:
-            return AssociationTask(config, classes, weights, load_weights, seed, cache_outputs)
-        return GeoGraphTask(config, classes, weights, load_weights, seed)
+            return AssociationTask(config, classes, weights, load_weights, seed, cache_outputs,
+                                   calibrate_edges)
+        return GeoGraphTask(config, classes, weights, load_weights, seed, calibrate_edges)
     raise RunError(f"unknown model kind {kind!r} in checkpoint")

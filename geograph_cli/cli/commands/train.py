@@ -94,6 +94,10 @@ def train(
                                        help="Start from a detector-stage run (folder or .pt); "
                                             "required by --stage association."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn augmentation off."),
+    calibrate_edges: bool = typer.Option(
+        False, "--calibrate-edges",
+        help="Refit the GNN's edge probabilities on val (Platt scaling) at every validation; "
+             "see README: at the 0.5 threshold it can leave no edge."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out with its own settings "
                                      "(--epochs, --max-steps, --minutes, --workers may change)."),
@@ -156,7 +160,8 @@ def train(
                       time_budget_s=None if minutes is None else minutes * 60.0,
                       scenes_per_batch=scenes_per_batch, lr=lr, seed=seed, workers=workers,
                       max_views=max_views,
-                      augment=AugmentConfig.off() if no_augment else AugmentConfig())
+                      augment=AugmentConfig.off() if no_augment else AugmentConfig(),
+                      calibrate_edges=calibrate_edges)
     if not resume and ctx.is_main:  # only now, with the inputs checked, may --out go
         output_dir(out, overwrite, inputs=(data, init_detector, weights), markers=RUN_MARKERS,
                    what="run folder")
