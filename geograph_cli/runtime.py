@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 from dataclasses import dataclass
+from datetime import timedelta
 
 import torch
 import torch.distributed as dist
@@ -37,12 +38,17 @@ class DistributedContext:
         return cls(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def init_distributed(ctx: DistributedContext) -> None:
-    """Join the torchrun process group: nccl on GPUs, gloo on CPU."""
+def init_distributed(ctx: DistributedContext, timeout: timedelta | None = None) -> None:
+    """Join the torchrun process group: nccl on GPUs, gloo on CPU. timeout: how long a
+    collective waits for the slowest rank (None: torch's default, 30 min for gloo)."""
     if ctx.world_size > 1 and not dist.is_initialized():
         if torch.cuda.is_available():
             torch.cuda.set_device(ctx.local_rank)
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        if timeout is None:
+            dist.init_process_group(backend)
+        else:
+            dist.init_process_group(backend, timeout=timeout)
 
 
 def close_distributed() -> None:

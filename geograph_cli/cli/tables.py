@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from rich.console import Console
 from rich.table import Table
@@ -128,3 +128,15 @@ def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
     return table
 
 
+def rank_summary_table(ranks: list[Any]) -> Table:
+    """Under torchrun: what each rank did (mapping.distributed.RankReport each)."""
+    table = Table(title="geograph map: ranks")
+    for name in ("rank", "tiles", "images read", "in own cores", "detected now", "detections",
+                 "objects sent", "sent KiB", "read s", "detect s", "associate s"):
+        table.add_column(name, justify="right")
+    for r in ranks:
+        table.add_row(str(r.rank), str(r.tiles), str(r.images), str(r.owned_images),
+                      str(r.detected), str(r.detections), str(r.objects),
+                      f"{r.sent_bytes / 1024:.1f}",
+                      *(f"{r.seconds.get(k, 0.0):.1f}" for k in ("read", "detect", "associate")))
+    return table

@@ -194,6 +194,13 @@ def camera_hfov_deg(images: MapImages) -> np.ndarray:
                      for c in images.cameras])
 
 
+def window_options(options: MapOptions) -> WindowOptions:
+    """The window association settings of a map run's options."""
+    return WindowOptions(radius_m=options.window_radius_m, max_nodes=options.max_nodes,
+                         aggregate=options.edge_aggregate, tile_size_m=options.tile_size_m,
+                         tile_margin_m=options.tile_margin_m, batch=options.scene_batch)
+
+
 def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: DetectionTable,
                            det_pos: np.ndarray, store: PartialStore, options: MapOptions,
                            on_capped: Callable[[int], None] | None = None
@@ -201,9 +208,7 @@ def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: Detect
     """Stage B over the whole map: window edge scores, one clustering per tile; each
     finished tile is stored, so a resumed run skips it. Returns the map objects'
     detection indices."""
-    window = WindowOptions(radius_m=options.window_radius_m, max_nodes=options.max_nodes,
-                           aggregate=options.edge_aggregate, tile_size_m=options.tile_size_m,
-                           tile_margin_m=options.tile_margin_m, batch=options.scene_batch)
+    window = window_options(options)
     done = store.load_scene_groups()
 
     def save(tile: int, objects: list[np.ndarray]) -> None:

@@ -109,6 +109,43 @@ def associate_tile(tile: Tile, cameras: CameraSet, det_image: np.ndarray,
     return [dets[order[starts[k]:starts[k + 1]]] for k in range(int(labels.max()) + 1)]
 
 
+def active_tiles(cameras: CameraSet, options: WindowOptions) -> list[Tile]:
+    """The tiles of the usable cameras (tile cameras are indices into all cameras), in
+    the order association visits them; tile t of this list is "tile t" of the store."""
+    active = np.arange(len(cameras.pos)) if cameras.usable is None \
+        else np.flatnonzero(cameras.usable)
+    return [replace(t, cameras=active[t.cameras])
+            for t in make_tiles(cameras.pos[active], options.tile_size_m, options.margin_m)]
+
+
+def owned_tile_objects(t: int, tiles: list[Tile], cameras: CameraSet, det_image: np.ndarray,
+                       det_score: np.ndarray, det_pos: np.ndarray, scorer: WindowScorer,
+                       method: str, threshold: float, options: WindowOptions,
+                       dets_of_camera: Sequence[np.ndarray],
+                       on_capped: Callable[[int], None] | None = None) -> list[np.ndarray]:
+    """The objects tile t finds and owns (their mean per-view position lies nearest its
+    core). Needs only the detections of the tile's cameras (core and margin)."""
+    found = associate_tile(tiles[t], cameras, det_image, det_score, scorer, method,
+                           threshold, options, dets_of_camera, on_capped)
+    centres = np.array([det_pos[g].mean(axis=0) for g in found]).reshape(-1, 2)
+    owner = owning_tile(tiles, centres)
+    return [g for g, o in zip(found, owner, strict=True) if o == t]
+
+
+def claim_detections(per_tile: Sequence[Sequence[np.ndarray]], n: int) -> list[np.ndarray]:
+    """The map objects from every tile's owned objects, tiles in order: a detection kept by
+    an earlier tile is not given to a later one (an object left empty disappears)."""
+    taken = np.zeros(n, dtype=bool)
+    objects: list[np.ndarray] = []
+    for kept in per_tile:
+        for g in kept:
+            g = g[~taken[g]]
+            if len(g):
+                taken[g] = True
+                objects.append(g)
+    return objects
+
+
 def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarray,
                   det_pos: np.ndarray, scorer: WindowScorer, method: str = "cannot_link",
                   threshold: float = 0.5, options: WindowOptions | None = None,
@@ -127,30 +164,20 @@ def associate_map(cameras: CameraSet, det_image: np.ndarray, det_score: np.ndarr
     """
     options = options or WindowOptions()
     done = done or {}
-    active = np.arange(len(cameras.pos)) if cameras.usable is None \
-        else np.flatnonzero(cameras.usable)
-    tiles = [replace(t, cameras=active[t.cameras])
-             for t in make_tiles(cameras.pos[active], options.tile_size_m, options.margin_m)]
+    tiles = active_tiles(cameras, options)
     dets_of_camera = detections_by_camera(np.asarray(det_image), len(cameras.pos))
-    taken = np.zeros(len(det_image), dtype=bool)
-    objects: list[np.ndarray] = []
-    for t, tile in enumerate(tiles):
+    per_tile = []
+    for t in range(len(tiles)):
         if t in done:
             kept = done[t]
         else:
-            found = associate_tile(tile, cameras, det_image, det_score, scorer,
-                                   method, threshold, options, dets_of_camera, on_capped)
-            centres = np.array([det_pos[g].mean(axis=0) for g in found]).reshape(-1, 2)
-            owner = owning_tile(tiles, centres)
-            kept = [g for g, o in zip(found, owner, strict=True) if o == t]
+            kept = owned_tile_objects(t, tiles, cameras, det_image, det_score, det_pos,
+                                      scorer, method, threshold, options, dets_of_camera,
+                                      on_capped)
             if on_tile is not None:
                 on_tile(t, kept)
-        for g in kept:
-            g = g[~taken[g]]
-            if len(g):
-                taken[g] = True
-                objects.append(g)
-    return objects
+        per_tile.append(kept)
+    return claim_detections(per_tile, len(det_image))
 
 
 def labels_from_objects(objects: Sequence[np.ndarray], n: int) -> np.ndarray:

@@ -147,6 +147,16 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
         issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
               f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
               "highest-scoring boxes) were kept")
+    return complete_map(labels, fused, table, places, images, ok, frame, classes, options,
+                        stats, issue, t1)
+
+
+def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
+                 places: DetectionPlaces, images: MapImages, ok: np.ndarray,
+                 frame: LocalFrame, classes: list[str], options: MapOptions, stats: MapStats,
+                 issue: Issue, t1: float) -> MapResult:
+    """After association and fusion: refinement (if asked), evidence scores and
+    --min-views; t1 is when association ended (fusion counts as merge time)."""
     shifts = None
     if options.refine and len(fused.east):
         t2 = time.perf_counter()
@@ -265,42 +275,45 @@ class MapProgress:
 
 @dataclass
 class MapRun:
-    """A finished map run: the result, the files written and the scene pictures made."""
+    """A finished map run: the result, the files written and the scene pictures made
+    (under torchrun, also what each rank did)."""
 
-    result: MapResult
+    result: MapResult | None  # None on the ranks other than 0 of a torchrun run
     written: list[Path]
     viz_count: int | None = None
     stats: MapStats = field(default_factory=MapStats)
+    main: bool = True  # the process that wrote the map (rank 0) prints the summary
+    ranks: list[Any] = field(default_factory=list)  # mapping.distributed.RankReport each
 
 
-def map_run(src: Path, model: Path, out: Path, options: MapOptions,
-            progress: MapProgress | None = None) -> MapRun:
-    """Map the posed images of src (a photo folder or a prepared DATA) with the model of
-    a run folder or .pt, write the layers to out (.gpkg / .geojson) and return the run.
+@dataclass
+class MapSetup:
+    """What a map run starts from: the loaded model, the options with the model's
+    defaults, the --class labels kept, the input (records, scenes, notes) and its images."""
 
-    The checkpoint is checked before any work (RunError); an unknown --class is a
-    UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
-    removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
-    """
-    from geograph_cli.export.vector import write_layers
-    from geograph_cli.mapping.associate import ModelEdgeScorer
-    from geograph_cli.mapping.detect import BatchDetector, detect_images
+    loaded: Any  # model.loading.LoadedModel
+    options: MapOptions
+    keep_labels: list[int] | None
+    inputs: Any  # mapping.input.MapInput
+    images: MapImages
+    stats: MapStats
+
+
+def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress,
+              dev: Any) -> MapSetup:
+    """Load the model on dev (checked before any work: RunError) and read the input's
+    poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
+    usable image a DataError."""
     from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
-    from geograph_cli.mapping.layers import map_layers
-    from geograph_cli.mapping.localize import localise_detections
-    from geograph_cli.mapping.store import partial_dir, run_manifest
-    from geograph_cli.mapping.viz import write_map_viz
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
-    from geograph_cli.runtime import DistributedContext, pick_device, set_cpu_threads
+    from geograph_cli.runtime import set_cpu_threads
 
-    progress = progress or MapProgress()
-    dev = pick_device(options.device, DistributedContext())
     # Checkpoint problems stop here, before any work.
     loaded = load_model(model, dev, require=GEOGRAPH_KIND,
                         refusal="a {kind!r}-only checkpoint; map needs a model trained end "
                                 "to end (geograph train --stage all)")
-    net, cfg = loaded.model, loaded.config
+    cfg = loaded.config
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
     if dev.type == "cpu" and options.all_cores:
@@ -319,20 +332,66 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     require_images(inputs, src)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     stats.add_time("read", time.perf_counter() - t0)
+    return MapSetup(loaded, options, keep_labels, inputs, images, stats)
 
-    store = PartialStore(partial_dir(out))
-    store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
-    detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels)
-    progress.start(len(images), sum(len(c.done) for c in store.load_detections())
-                   if options.resume else 0)
+
+def image_detector(setup: MapSetup, progress: MapProgress, stats: MapStats
+                   ) -> Callable[[Sequence[int]], Any]:
+    """detect(indices) -> DetectChunks of those images (Stage A), reporting progress and
+    adding read / detect times to stats."""
+    from geograph_cli.mapping.detect import BatchDetector, detect_images
+
+    options = setup.options
+    detector = BatchDetector(setup.loaded.model, options.score_thr, options.nms_iou,
+                             setup.keep_labels)
 
     def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
-        return detect_images(detector, images, indices, options.batch_size, options.workers,
-                             options.chunk_images, on_progress=progress.advance,
-                             timer=stats.add_time, max_pixels=options.max_pixels)
+        return detect_images(detector, setup.images, indices, options.batch_size,
+                             options.workers, options.chunk_images,
+                             on_progress=progress.advance, timer=stats.add_time,
+                             max_pixels=options.max_pixels)
+
+    return detect
+
+
+def map_run(src: Path, model: Path, out: Path, options: MapOptions,
+            progress: MapProgress | None = None) -> MapRun:
+    """Map the posed images of src (a photo folder or a prepared DATA) with the model of
+    a run folder or .pt, write the layers to out (.gpkg / .geojson) and return the run.
+
+    The checkpoint is checked before any work (RunError); an unknown --class is a
+    UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
+    removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
+    Launched by torchrun with several processes, the run is split by tiles over the
+    ranks (mapping.distributed).
+    """
+    from geograph_cli.export.vector import write_layers
+    from geograph_cli.mapping.associate import ModelEdgeScorer
+    from geograph_cli.mapping.layers import map_layers
+    from geograph_cli.mapping.localize import localise_detections
+    from geograph_cli.mapping.store import partial_dir, run_manifest
+    from geograph_cli.mapping.viz import write_map_viz
+    from geograph_cli.runtime import DistributedContext, pick_device
+
+    progress = progress or MapProgress()
+    ctx = DistributedContext.from_env()
+    if ctx.world_size > 1:
+        from geograph_cli.mapping.distributed import distributed_map_run
+
+        return distributed_map_run(src, model, out, options, progress, ctx)
+    dev = pick_device(options.device, ctx)
+    setup = setup_map(src, model, options, progress, dev)
+    net, cfg, options = setup.loaded.model, setup.loaded.config, setup.options
+    inputs, images, stats = setup.inputs, setup.images, setup.stats
+
+    store = PartialStore(partial_dir(out))
+    store.open(run_manifest(setup.loaded.path, images, inputs.scenes, options), options.resume)
+    progress.start(len(images), sum(len(c.done) for c in store.load_detections())
+                   if options.resume else 0)
+    detect = image_detector(setup, progress, stats)
 
     result = run_map(
-        images, inputs.scenes, loaded.classes, detect,
+        images, inputs.scenes, setup.loaded.classes, detect,
         lambda table, frame: ModelEdgeScorer(net, images, table, frame),
         lambda table, frame: localise_detections(net, images, table, frame),
         store, options, cfg.detector.fpn_channels, stats, progress.issue)

@@ -134,6 +134,11 @@ class PartialStore:
         self._lock_fd = fd
         _HELD_LOCKS[key] = fd
 
+    def lock(self) -> None:
+        """Hold the store's lock without opening it (a torchrun run's rank 0 holds
+        OUT.partial/ while the ranks keep their own stores inside)."""
+        self._lock()
+
     def _unlock(self) -> None:
         if self._lock_fd is not None:
             for key, fd in list(_HELD_LOCKS.items()):

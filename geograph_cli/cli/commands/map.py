@@ -8,7 +8,7 @@ import typer
 
 from geograph_cli.cli.console import info, stdout, warn
 from geograph_cli.cli.progress import ImageBar
-from geograph_cli.cli.tables import map_summary_table
+from geograph_cli.cli.tables import map_summary_table, print_table, rank_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
 from geograph_cli.clustering.scene import CLUSTER_METHODS
 from geograph_cli.errors import UsageError
@@ -240,10 +240,14 @@ def map_command(
         raise typer.Exit(130) from None
     finally:
         shown.close()
+    warnings.close()
+    if not run.main:  # another rank of a torchrun run: rank 0 prints the summary
+        return
     if run.viz_count is not None:
         info(f"wrote {run.viz_count} scene picture(s) to {viz}")
-    warnings.close()
     stdout.print(map_summary_table(run.stats, run.written))
+    if run.ranks:
+        print_table(rank_summary_table(run.ranks))
 
 
 def register(app: typer.Typer) -> None:
