@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import os
 import pickle
 import shutil
 import time
@@ -187,10 +188,18 @@ class _Ranks:
         # Objects travel over gloo, also when the default group is nccl (GPU nodes).
         self.group = None if dist.get_backend() == "gloo" else dist.new_group(backend="gloo")
 
+    def _raise_own(self, error: BaseException) -> None:
+        """Raise this rank's failure: a file system error as a RunError naming the rank,
+        anything else as it is (a GeoGraphError is a user's problem, the rest a bug that
+        keeps its traceback)."""
+        if isinstance(error, OSError):
+            raise RunError(f"rank {self.rank}: {error}") from error
+        raise error
+
     def _failed(self, statuses: Sequence[tuple[str | None, Any]],
                 error: BaseException | None, step: str) -> None:
         if error is not None:
-            raise error
+            self._raise_own(error)
         for r, (reason, _) in enumerate(statuses):
             if reason is not None:
                 raise RunError(f"rank {r} failed ({step}): {reason}; no map was written "
@@ -231,7 +240,7 @@ class _Ranks:
         self._collective(step, lambda: self.dist.broadcast_object_list(box, src=0,
                                                                         group=self.group))
         if error is not None:
-            raise error
+            self._raise_own(error)
         if box[0] is not None:
             r, reason = box[0]
             raise RunError(f"rank {r} failed: {reason}; no map was written (what the ranks "
@@ -356,7 +365,10 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
     # checks once it is here, so rank 0 may make OUT.partial/ after this step.
     def plan() -> tuple[Any, Any, Any, Any, TilePlan]:
         dev = pick_device(options.device, ctx)
-        setup = setup_map(src, model, options, shown if rank == 0 else MapProgress(), dev)
+        # The processes of one machine share its cores (K processes: cores / K each).
+        threads = max(1, (os.cpu_count() or 1) // int(os.environ.get("LOCAL_WORLD_SIZE", "1")))
+        setup = setup_map(src, model, options, shown if rank == 0 else MapProgress(), dev,
+                          threads)
         frame = map_frame(setup.images)
         cameras = map_cameras(setup.images, frame)
         window = window_options(setup.options)

@@ -300,10 +300,10 @@ class MapSetup:
 
 
 def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress,
-              dev: Any) -> MapSetup:
+              dev: Any, threads: int | None = None) -> MapSetup:
     """Load the model on dev (checked before any work: RunError) and read the input's
     poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
-    usable image a DataError."""
+    usable image a DataError. threads: CPU threads for the model (None: every core)."""
     from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
@@ -317,7 +317,7 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
     if dev.type == "cpu" and options.all_cores:
-        set_cpu_threads()
+        set_cpu_threads(threads)
 
     stats = MapStats()
     t0 = time.perf_counter()
