@@ -11,7 +11,7 @@ the margins cost) and the detector's seconds per image read. The two maps are co
 (same objects within 1 cm). Run it on an idle machine for figures to quote; the machine's
 load (``uptime``) is printed before and after.
 
-    python benchmarks/map_distributed.py --images 48 --procs 2 --tile-size 150
+    python benchmarks/map_distributed.py --images 48 --procs 2 --tile-size 100 --tile-margin 40
 """
 
 from __future__ import annotations
@@ -19,6 +19,7 @@ from __future__ import annotations
 import argparse
 import os
 import re
+import resource
 import shutil
 import subprocess
 import sys
@@ -32,13 +33,17 @@ from map_speed import make_checkpoint  # noqa: E402  (a sibling script, not a pa
 STAGES = ("read", "detect", "associate", "refine", "merge", "write", "exchange")
 
 
-def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[str, float]:
+def run(cmd: list[str], env: dict[str, str] | None = None) -> tuple[str, float, float]:
+    """stdout, wall seconds and CPU seconds (user + system, all child processes)."""
+    before = resource.getrusage(resource.RUSAGE_CHILDREN)
     start = time.perf_counter()
     done = subprocess.run(cmd, capture_output=True, text=True, check=False, env=env)
     wall = time.perf_counter() - start
+    after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if done.returncode != 0:
         sys.exit(f"{' '.join(cmd)} failed:\n{done.stderr[-4000:]}")
-    return done.stdout, wall
+    cpu = (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)
+    return done.stdout, wall, cpu
 
 
 def stage_seconds(summary: str) -> dict[str, float]:
@@ -95,6 +100,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-detections", type=int, default=20)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--repeats", type=int, default=2,
+                        help="pairs of runs (1 process, then K), alternated")
     args = parser.parse_args()
     torchrun = shutil.which("torchrun", path=str(Path(sys.executable).parent))
     if torchrun is None:
@@ -109,29 +116,42 @@ def main() -> None:
         make_checkpoint(root / "model.pt", args.max_detections)
         common = [str(root / "data"), "--model", str(root / "model.pt"), "--score-thr",
                   "0.005", "--batch-size", str(args.batch_size), "--workers", "0",
-                  "--device", args.device, "--tile-size", str(args.tile_size)]
+                  "--device", args.device, "--tile-size", str(args.tile_size),
+                  "--overwrite"]
         if args.tile_margin is not None:
             common += ["--tile-margin", str(args.tile_margin)]
-        one_out, one_wall = run([*geograph, "map", *common, "--out", str(root / "one.gpkg")])
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
-        many_out, many_wall = run([torchrun, "--standalone", "--nproc-per-node",
-                                   str(args.procs), "-m", "geograph_cli", "map", *common,
-                                   "--out", str(root / "many.gpkg")], env)
+        runs = []
+        # Alternate the two, so that a machine shared with other jobs loads both alike.
+        for _ in range(args.repeats):
+            one = run([*geograph, "map", *common, "--out", str(root / "one.gpkg")])
+            many = run([torchrun, "--standalone", "--nproc-per-node", str(args.procs), "-m",
+                        "geograph_cli", "map", *common, "--out", str(root / "many.gpkg")], env)
+            runs.append((one, many))
+            print(f"  1 process {one[1]:.1f} s wall / {one[2]:.1f} s CPU; {args.procs} "
+                  f"processes {many[1]:.1f} s wall / {many[2]:.1f} s CPU; {uptime()}")
         gap = same_objects(root / "one.gpkg", root / "many.gpkg")
     print(f"load after:  {uptime()}")
-    one_s, many_s = stage_seconds(one_out), stage_seconds(many_out)
-    merge = sum(many_s[k] for k in ("exchange", "merge", "refine", "write"))
+    print(f"\n{args.images} panoramas, tiles {args.tile_size:g} m, {os.cpu_count()} cores")
+    print("| run | processes | wall s | CPU s | images/s | detect s (rank 0) | merge share |")
+    print("|---|---|---|---|---|---|---|")
+    ratios = []
+    for k, ((one_out, one_wall, one_cpu), (many_out, many_wall, many_cpu)) in enumerate(runs):
+        one_s, many_s = stage_seconds(one_out), stage_seconds(many_out)
+        one_merge = sum(one_s[key] for key in ("merge", "refine", "write"))
+        merge = sum(many_s[key] for key in ("exchange", "merge", "refine", "write"))
+        print(f"| {k + 1} | 1 | {one_wall:.1f} | {one_cpu:.1f} | {args.images / one_wall:.2f} "
+              f"| {one_s['detect']:.1f} | {one_merge / one_wall:.1%} |")
+        print(f"| {k + 1} | {args.procs} | {many_wall:.1f} | {many_cpu:.1f} | "
+              f"{args.images / many_wall:.2f} | {many_s['detect']:.1f} | "
+              f"{merge / many_wall:.1%} |")
+        ratios.append((many_wall / one_wall, many_cpu / one_cpu))
+    for k, (wall_ratio, cpu_ratio) in enumerate(ratios):
+        print(f"run {k + 1}: wall time {args.procs} / 1 processes {wall_ratio:.2f}, "
+              f"CPU time {cpu_ratio:.2f}")
+    many_out = runs[-1][1][0]
     rows = rank_rows(many_out)
     read = sum(int(r[2]) for r in rows)
-    print(f"\n{args.images} panoramas, tiles {args.tile_size:g} m, {os.cpu_count()} cores")
-    print("| processes | wall s | images/s | detect s (rank 0) | merge share |")
-    print("|---|---|---|---|---|")
-    one_merge = sum(one_s[k] for k in ("merge", "refine", "write"))
-    print(f"| 1 | {one_wall:.1f} | {args.images / one_wall:.2f} | {one_s['detect']:.1f} | "
-          f"{one_merge / one_wall:.1%} |")
-    print(f"| {args.procs} | {many_wall:.1f} | {args.images / many_wall:.2f} | "
-          f"{many_s['detect']:.1f} | {merge / many_wall:.1%} |")
-    print(f"\nwall time ratio {args.procs} / 1 processes: {many_wall / one_wall:.2f}")
     print(f"images read by all ranks: {read} for {args.images} images "
           f"(x{read / args.images:.2f} from the margins)")
     for r in rows:
@@ -139,7 +159,6 @@ def main() -> None:
         per = detect / images if images else float("nan")
         print(f"rank {r[0]}: {r[1]} tiles, {images} images read, {r[5]} detections, "
               f"sent {r[7]} KiB, detect {detect:.1f} s ({per * 1000:.0f} ms per image)")
-    print(f"one-process detect: {one_s['detect'] / args.images * 1000:.0f} ms per image")
     print(f"largest object distance between the two maps: {gap:.4f} m")
 
 
