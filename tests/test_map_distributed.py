@@ -26,6 +26,7 @@ from geograph_cli.mapping.distributed import (
     balance_tiles,
     check_distributed_options,
     plan_tiles,
+    refuse_single_process_resume,
 )
 from geograph_cli.mapping.global_association import claim_detections
 from geograph_cli.mapping.options import MapOptions
@@ -85,6 +86,15 @@ def test_settings_a_torchrun_map_cannot_honour_are_refused() -> None:
         check_distributed_options(MapOptions(tile_size_m=50.0, association="scenes"))
     with pytest.raises(UsageError, match="--viz"):
         check_distributed_options(MapOptions(tile_size_m=50.0, viz=Path("v")))
+
+
+def test_one_process_refuses_to_resume_a_torchrun_store(tmp_path) -> None:
+    top = partial_dir(tmp_path / "m.gpkg")
+    (top / RANK_DIR.format(rank=0)).mkdir(parents=True)
+    with pytest.raises(UsageError, match="made by a torchrun run"):
+        refuse_single_process_resume(top)
+    (top / "manifest.json").write_text("{}")  # a one-process store: not refused here
+    refuse_single_process_resume(top)
 
 
 # --- two processes --------------------------------------------------------------------------

@@ -324,6 +324,15 @@ def _prepare_top(top: Path, resume: bool) -> PartialStore:
     return holder
 
 
+def refuse_single_process_resume(top: Path) -> None:
+    """UsageError when one process is asked to resume the per-rank store of a torchrun
+    run (it would find no manifest of its own)."""
+    if not (top / MANIFEST_NAME).is_file() and any(top.glob("rank-*")):
+        raise UsageError(f"--resume: {top} was made by a torchrun run (one folder per "
+                         "rank): resume it under torchrun with the same processes, or use "
+                         "--overwrite to start over")
+
+
 def distributed_map_run(src: Path, model: Path, out: Path, options: MapOptions,
                         progress: MapProgress, ctx: Any) -> MapRun:
     """map_run on every rank of a torchrun launch (see the module notes); rank 0 returns

@@ -384,6 +384,10 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     net, cfg, options = setup.loaded.model, setup.loaded.config, setup.options
     inputs, images, stats = setup.inputs, setup.images, setup.stats
 
+    if options.resume:
+        from geograph_cli.mapping.distributed import refuse_single_process_resume
+
+        refuse_single_process_resume(partial_dir(out))
     store = PartialStore(partial_dir(out))
     store.open(run_manifest(setup.loaded.path, images, inputs.scenes, options), options.resume)
     progress.start(len(images), sum(len(c.done) for c in store.load_detections())
