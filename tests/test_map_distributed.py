@@ -21,16 +21,15 @@ import pytest
 from map_fixtures import save_tiny_checkpoint, synth_data, tiny_model
 
 from geograph_cli.errors import UsageError
-from geograph_cli.mapping.distributed import (
-    RANK_DIR,
-    balance_tiles,
-    check_distributed_options,
-    plan_tiles,
-    refuse_single_process_resume,
-)
+from geograph_cli.mapping.distributed import balance_tiles, check_distributed_options, plan_tiles
 from geograph_cli.mapping.global_association import claim_detections
 from geograph_cli.mapping.options import MapOptions
-from geograph_cli.mapping.store import PartialStore, partial_dir
+from geograph_cli.mapping.store import (
+    RANK_DIR,
+    PartialStore,
+    partial_dir,
+    refuse_single_process_resume,
+)
 
 # Random weights score about 0.01 everywhere: a low threshold keeps detections to map.
 # Tiles of 40 m with 20 m of margin: each rank reads its cores and margins, not the street.

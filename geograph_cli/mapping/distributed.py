@@ -46,13 +46,12 @@ from geograph_cli.mapping.detect import DetectChunk, DetectionTable
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.options import MapOptions, MapStats
 from geograph_cli.mapping.run import MapProgress, MapRun
-from geograph_cli.mapping.store import MANIFEST_NAME, PartialStore
+from geograph_cli.mapping.store import MANIFEST_NAME, RANK_DIR, PartialStore
 from geograph_cli.mapping.tiles import Tile, make_tiles
 
 # A collective waits this long for the slowest rank: ranks finish their tiles at
 # different times (hours apart at city scale), and torch's default (30 min) would abort.
 COLLECTIVE_TIMEOUT = timedelta(hours=24)
-RANK_DIR = "rank-{rank:05d}"
 # Detection columns sent to rank 0 (the node features stay on the ranks: the GNN ran there).
 SENT_COLUMNS = ("image", "boxes_model", "boxes_image", "score", "label")
 
@@ -324,13 +323,17 @@ def _prepare_top(top: Path, resume: bool) -> PartialStore:
     return holder
 
 
-def refuse_single_process_resume(top: Path) -> None:
-    """UsageError when one process is asked to resume the per-rank store of a torchrun
-    run (it would find no manifest of its own)."""
-    if not (top / MANIFEST_NAME).is_file() and any(top.glob("rank-*")):
-        raise UsageError(f"--resume: {top} was made by a torchrun run (one folder per "
-                         "rank): resume it under torchrun with the same processes, or use "
-                         "--overwrite to start over")
+def launched_map_run(src: Path, model: Path, out: Path, options: MapOptions,
+                     progress: MapProgress | None = None) -> MapRun:
+    """The command's entry point: mapping.run.map_run, or, launched by torchrun with
+    several processes (WORLD_SIZE > 1), the same map made by the ranks together."""
+    from geograph_cli.mapping.run import map_run
+    from geograph_cli.runtime import DistributedContext
+
+    ctx = DistributedContext.from_env()
+    if ctx.world_size <= 1:
+        return map_run(src, model, out, options, progress)
+    return distributed_map_run(src, model, out, options, progress or MapProgress(), ctx)
 
 
 def distributed_map_run(src: Path, model: Path, out: Path, options: MapOptions,

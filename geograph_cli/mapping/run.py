@@ -362,31 +362,23 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     The checkpoint is checked before any work (RunError); an unknown --class is a
     UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
     removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
-    Launched by torchrun with several processes, the run is split by tiles over the
-    ranks (mapping.distributed).
+    One process: under torchrun, mapping.distributed.launched_map_run splits the run.
     """
     from geograph_cli.export.vector import write_layers
     from geograph_cli.mapping.associate import ModelEdgeScorer
     from geograph_cli.mapping.layers import map_layers
     from geograph_cli.mapping.localize import localise_detections
-    from geograph_cli.mapping.store import partial_dir, run_manifest
+    from geograph_cli.mapping.store import partial_dir, refuse_single_process_resume, run_manifest
     from geograph_cli.mapping.viz import write_map_viz
     from geograph_cli.runtime import DistributedContext, pick_device
 
     progress = progress or MapProgress()
-    ctx = DistributedContext.from_env()
-    if ctx.world_size > 1:
-        from geograph_cli.mapping.distributed import distributed_map_run
-
-        return distributed_map_run(src, model, out, options, progress, ctx)
-    dev = pick_device(options.device, ctx)
+    dev = pick_device(options.device, DistributedContext())
     setup = setup_map(src, model, options, progress, dev)
     net, cfg, options = setup.loaded.model, setup.loaded.config, setup.options
     inputs, images, stats = setup.inputs, setup.images, setup.stats
 
     if options.resume:
-        from geograph_cli.mapping.distributed import refuse_single_process_resume
-
         refuse_single_process_resume(partial_dir(out))
     store = PartialStore(partial_dir(out))
     store.open(run_manifest(setup.loaded.path, images, inputs.scenes, options), options.resume)

@@ -35,6 +35,8 @@ from geograph_cli.mapping.detect import DetectChunk, DetectionTable, MapImages
 from geograph_cli.mapping.options import MapOptions
 
 PARTIAL_SUFFIX = ".partial"
+# Under torchrun each rank keeps its own store in OUT.partial/rank-NNNNN/.
+RANK_DIR = "rank-{rank:05d}"
 
 
 PARTIAL_FORMAT = 2  # 2: chunk lists in the manifest, image sizes and mtimes, lock file
@@ -322,3 +324,12 @@ def run_manifest(model_path: Path, images: MapImages, scenes: Sequence[Sequence[
             "model_bytes": stat.st_size, "model_mtime_ns": stat.st_mtime_ns,
             "images": digest.hexdigest(), "scenes": scene_digest.hexdigest(),
             "options": options.fingerprint()}
+
+
+def refuse_single_process_resume(top: Path) -> None:
+    """UsageError when one process is asked to resume the per-rank store of a torchrun
+    run (it would find no manifest of its own)."""
+    if not (top / MANIFEST_NAME).is_file() and any(top.glob("rank-*")):
+        raise UsageError(f"--resume: {top} was made by a torchrun run (one folder per "
+                         "rank): resume it under torchrun with the same processes, or use "
+                         "--overwrite to start over")

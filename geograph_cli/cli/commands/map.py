@@ -194,7 +194,8 @@ def map_command(
     _check_targets(out, all_layers, overwrite, resume)
 
     from geograph_cli.mapping import options as map_options
-    from geograph_cli.mapping.run import MapProgress, map_run
+    from geograph_cli.mapping.distributed import launched_map_run
+    from geograph_cli.mapping.run import MapProgress
     from geograph_cli.mapping.store import partial_dir
 
     options = map_options.MapOptions(
@@ -233,7 +234,7 @@ def map_command(
 
     shown = Shown()
     try:
-        run = map_run(src, model, out, options, shown)
+        run = launched_map_run(src, model, out, options, shown)  # torchrun: ranks
     except KeyboardInterrupt:
         shown.close()
         warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
