@@ -1,7 +1,8 @@
 """``geograph map`` on several processes or machines (torchrun): tiles per rank, one merge.
 
 Launched by ``torchrun --nnodes N --nproc-per-node K -m geograph_cli map ...`` (WORLD_SIZE
-> 1), ``map_run`` hands over to ``distributed_map_run``:
+> 1), the command's ``launched_map_run`` runs ``distributed_map_run`` on every rank
+(otherwise mapping.run.map_run):
 
 1. Every rank reads the poses (metadata only) and makes the same plan: the geographic
    tiles of ``--tile-size`` (mapping.tiles) over all cameras, each with its
