@@ -16,6 +16,7 @@ import os
 import re
 from contextlib import AbstractContextManager, nullcontext
 from dataclasses import dataclass
+from datetime import timedelta
 from typing import TYPE_CHECKING
 
 from geograph_cli.errors import RunError, UsageError
@@ -49,15 +50,20 @@ class DistributedContext:
         return cls(int(os.environ["RANK"]), world, int(os.environ.get("LOCAL_RANK", "0")))
 
 
-def init_distributed(ctx: DistributedContext) -> None:
-    """Join the torchrun process group: nccl on GPUs, gloo on CPU."""
+def init_distributed(ctx: DistributedContext, timeout: timedelta | None = None) -> None:
+    """Join the torchrun process group: nccl on GPUs, gloo on CPU. timeout: how long a
+    collective waits for the slowest rank (None: torch's default, 30 min for gloo)."""
     import torch
     import torch.distributed as dist
 
     if ctx.world_size > 1 and not dist.is_initialized():
         if torch.cuda.is_available():
             torch.cuda.set_device(ctx.local_rank)
-        dist.init_process_group("nccl" if torch.cuda.is_available() else "gloo")
+        backend = "nccl" if torch.cuda.is_available() else "gloo"
+        if timeout is None:
+            dist.init_process_group(backend)
+        else:
+            dist.init_process_group(backend, timeout=timeout)
 
 
 def close_distributed() -> None:

@@ -18,7 +18,7 @@ from geograph_cli.cli.options import (
     ObjectScore,
 )
 from geograph_cli.cli.progress import Stages
-from geograph_cli.cli.tables import map_summary_table
+from geograph_cli.cli.tables import map_summary_table, print_table, rank_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
 from geograph_cli.errors import UsageError
 
@@ -194,7 +194,8 @@ def map_command(
         model = choice.path
 
     from geograph_cli.mapping import options as map_options
-    from geograph_cli.mapping.run import MapProgress, map_run
+    from geograph_cli.mapping.distributed import launched_map_run
+    from geograph_cli.mapping.run import MapProgress
     from geograph_cli.mapping.store import partial_dir
 
     options = map_options.MapOptions(
@@ -233,18 +234,22 @@ def map_command(
             info(message)
 
     try:
-        run = map_run(src, model, out, options, Shown())
+        run = launched_map_run(src, model, out, options, Shown())  # torchrun: ranks
     except KeyboardInterrupt:
         stages.close()
         warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
         raise typer.Exit(130) from None
     finally:
         stages.close()
+    warnings.close()
+    if not run.main:  # another rank of a torchrun run: rank 0 prints the summary
+        return
     if run.viz_count is not None:
         info(f"wrote {run.viz_count} scene picture(s) to {viz}")
-    warnings.close()
     detail("seconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in run.stats.seconds.items()))
     stdout.print(map_summary_table(run.stats, run.written))
+    if run.ranks:
+        print_table(rank_summary_table(run.ranks))
 
 
 def register(app: typer.Typer) -> None:
