@@ -10,12 +10,22 @@ A random detector scores every anchor alike (about 0.01), so the benchmark keeps
 realistic work (a trained model at --score-thr 0.3 keeps a similar handful per image).
 
     python benchmarks/map_speed.py --images 24 --batch-size 4 --workers 1
+    python benchmarks/map_speed.py --backend torch onnxruntime openvino     # side by side
+    python benchmarks/map_speed.py --model runs/r1/best.pt --score-thr 0.3  # a trained model
+
+``--backend`` takes one or more detector backends (``geograph map --backend``); each maps
+the same city with the same checkpoint, one after the other (the first run of an ONNX
+backend exports the detector; that export is done before timing, by a warm-up map of 4
+images). ``--model`` maps with a trained checkpoint instead of random weights (it must be
+a 1024x512 model for the figures to compare), at ``--score-thr`` (default 0.005 for random
+weights, where every anchor scores about 0.01).
 """
 
 from __future__ import annotations
 
 import argparse
 import re
+import shutil
 import subprocess
 import sys
 import tempfile
@@ -23,7 +33,7 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-STAGES = ("read", "detect", "associate", "merge", "write")
+STAGES = ("read", "detect", "associate", "refine", "merge", "write")
 
 
 def make_checkpoint(path: Path, max_detections: int) -> None:
@@ -65,27 +75,63 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--max-detections", type=int, default=20)
+    parser.add_argument("--backend", nargs="+", default=["auto"],
+                        help="detector backend(s) of geograph map, each run in turn")
+    parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--model", type=Path, default=None,
+                        help="a trained GeoGraph checkpoint (default: random weights)")
+    parser.add_argument("--score-thr", type=float, default=None,
+                        help="default 0.005 with random weights, 0.3 with --model")
     args = parser.parse_args()
+    score_thr = args.score_thr if args.score_thr is not None else (
+        0.3 if args.model else 0.005)
     geograph = [sys.executable, "-m", "geograph_cli"]
     with tempfile.TemporaryDirectory(prefix="map_speed.") as tmp:
         root = Path(tmp)
         run([*geograph, "synth", str(root / "world"), "--cameras", str(args.images),
              "--seed", "1"])
         run([*geograph, "prepare", str(root / "world"), "--out", str(root / "data")])
-        make_checkpoint(root / "model.pt", args.max_detections)
-        start = time.perf_counter()
-        summary = run([*geograph, "map", str(root / "data"), "--model", str(root / "model.pt"),
-                       "--out", str(root / "map.gpkg"), "--score-thr", "0.005",
-                       "--batch-size", str(args.batch_size), "--workers", str(args.workers)])
-        wall = time.perf_counter() - start
-    seconds = stage_seconds(summary)
-    staged = sum(v for v in seconds.values() if v == v)
-    print(f"{args.images} panoramas 1024x512, cpu preset (random weights), "
+        model = root / "model.pt"
+        if args.model:
+            shutil.copy(args.model, model)  # the ONNX cache goes beside this copy
+        else:
+            make_checkpoint(model, args.max_detections)
+        results = []
+        for backend in args.backend:
+            extra = ["--backend", backend]
+            if args.threads:
+                extra += ["--threads", str(args.threads)]
+            if backend not in ("auto", "torch"):  # export + first compile outside the timing
+                run([*geograph, "map", str(root / "data"), "--model", str(model),
+                     "--out", str(root / "warm.gpkg"), "--limit", "4", "--overwrite",
+                     "--score-thr", str(score_thr), *extra])
+            start = time.perf_counter()
+            done = subprocess.run(
+                [*geograph, "map", str(root / "data"), "--model", str(model),
+                 "--out", str(root / "map.gpkg"), "--score-thr", str(score_thr),
+                 "--batch-size", str(args.batch_size), "--workers", str(args.workers),
+                 "--overwrite", *extra], capture_output=True, text=True, check=False)
+            wall = time.perf_counter() - start
+            if done.returncode != 0:
+                sys.exit(f"map --backend {backend} failed:\n{done.stderr}")
+            chosen = re.search(r"detector backend (\w+)", done.stderr)
+            results.append((backend if not chosen else f"{backend} ({chosen.group(1)})",
+                            wall, stage_seconds(done.stdout), done.stdout))
+    weights = f"checkpoint {args.model}" if args.model else "random weights"
+    print(f"{args.images} panoramas 1024x512, {weights}, --score-thr {score_thr}, "
           f"batch {args.batch_size}, {args.workers} worker(s)")
-    print(f"end to end (process start to exit): {wall:.1f} s = {args.images / wall:.2f} img/s")
-    print(f"pipeline stages: {staged:.1f} s = {args.images / staged:.2f} img/s")
-    for stage, value in seconds.items():
-        print(f"  {stage:<10} {value:7.1f} s  {100 * value / staged:5.1f} %")
+    for backend, wall, seconds, summary in results:
+        staged = sum(v for v in seconds.values() if v == v)
+        detections = re.search(r"detections\s*\S\s*([0-9,]+)", summary)
+        objects = re.search(r"objects\s*\S\s*([0-9,]+)", summary)
+        print(f"--backend {backend}: "
+              f"detections {detections.group(1) if detections else '?'}, "
+              f"objects {objects.group(1) if objects else '?'}")
+        print(f"  end to end (process start to exit): {wall:.1f} s = "
+              f"{args.images / wall:.2f} img/s")
+        print(f"  pipeline stages: {staged:.1f} s = {args.images / staged:.2f} img/s")
+        for stage, value in seconds.items():
+            print(f"    {stage:<10} {value:7.1f} s  {100 * value / staged:5.1f} %")
 
 
 if __name__ == "__main__":

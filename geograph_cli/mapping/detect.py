@@ -3,11 +3,12 @@
 ``MapImages`` holds the run's posed images, (M,) each, with camera dicts at model-input
 size. ``detect_images`` decodes and resizes them in DataLoader workers (``ImageReader``;
 a missing, unreadable or truncated file is a failure naming it, not an exception) and runs
-the BN-folded detector (``BatchDetector``) on batches, keeping per detection its boxes in
-model-input and original pixels (xyxy), score, label and the node feature at its anchor
-cell (float16) in a ``DetectionTable``, yielded in chunks so they can be stored as they
-come. ``cached_scene_batch`` rebuilds the camera part of a SceneBatch from the table's
-images for the later stages.
+the detector network through a backend (``BatchDetector``; torch, ONNX Runtime or
+OpenVINO, model.backends) on batches, keeping per detection its boxes in model-input and
+original pixels (xyxy), score, label and the node feature at its anchor cell (float16)
+in a ``DetectionTable``, yielded in chunks so they can be stored as they come.
+``cached_scene_batch`` rebuilds the camera part of a SceneBatch from the table's images
+for the later stages.
 """
 
 from __future__ import annotations
@@ -26,8 +27,9 @@ from geograph_cli.data.images import read_image_rgb, scaled_camera, to_tensor_im
 from geograph_cli.data.records import CameraRecord
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
+from geograph_cli.model.backends import DetectorBackend, TorchBackend
 from geograph_cli.model.batch import SceneBatch
-from geograph_cli.model.detector import DetectionDecoder, fuse_for_inference
+from geograph_cli.model.detector import DetectionDecoder
 from geograph_cli.model.geograph import GeoGraphModel
 from geograph_cli.model.graph import flatten_pyramid, gather_node_features
 
@@ -174,15 +176,15 @@ class DetectionTable:
 
 
 class BatchDetector:
-    """The detector, BN-folded for inference, + decoding + anchor-cell features."""
+    """The detector network run by a backend (model.backends; default: torch, BN-folded)
+    + decoding + anchor-cell features."""
 
     def __init__(self, model: GeoGraphModel, score_thr: float, nms_iou: float,
-                 keep_labels: Sequence[int] | None = None) -> None:
+                 keep_labels: Sequence[int] | None = None,
+                 backend: DetectorBackend | None = None) -> None:
         self.config = model.config.detector
-        self.net = fuse_for_inference(model.detector)
         self.device = next(model.parameters()).device
-        if self.device.type == "cpu":
-            self.net = self.net.to(memory_format=torch.channels_last)
+        self.net = backend or TorchBackend(model.detector, self.device)
         self.decoder = DetectionDecoder(self.config, score_threshold=score_thr,
                                         iou_threshold=nms_iou)
         self.keep_labels = None if keep_labels is None else torch.as_tensor(list(keep_labels))
@@ -190,10 +192,7 @@ class BatchDetector:
     @torch.inference_mode()
     def __call__(self, images: torch.Tensor) -> list[tuple[np.ndarray, ...]]:
         """(B, 3, H, W) -> per image (boxes (d, 4) model px, scores, labels, features)."""
-        x = images.to(self.device, non_blocking=True)
-        if self.device.type == "cpu":
-            x = x.contiguous(memory_format=torch.channels_last)
-        output = self.net(x)
+        output = self.net(images)
         detections = self.decoder(output)
         flat = flatten_pyramid(output.features)
         out = []

@@ -33,7 +33,10 @@ class MapOptions:
 
     Input: split (only its images / scenes), limit (the first N images by id), radius_m
     and views (regroup the scenes; defaults 30 m and 4 views for a photo folder).
-    Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model).
+    Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model),
+    backend for the detector network ('auto' | 'torch' | 'onnxruntime' | 'openvino',
+    model.backends; auto: the fastest installed), threads (CPU threads for it; None: every
+    core).
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
     and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
@@ -85,6 +88,8 @@ class MapOptions:
     views: int | None = None
     device: str = "auto"
     all_cores: bool = True
+    backend: str = "auto"
+    threads: int | None = None
     all_layers: bool = False
     viz: Path | None = None
     resume: bool = False

@@ -290,6 +290,7 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     from geograph_cli.mapping.localize import localise_detections
     from geograph_cli.mapping.store import partial_dir, run_manifest
     from geograph_cli.mapping.viz import write_map_viz
+    from geograph_cli.model.backends import make_backend, resolve_backend
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
     from geograph_cli.runtime import DistributedContext, pick_device, set_cpu_threads
@@ -303,8 +304,12 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     net, cfg = loaded.model, loaded.config
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
-    if dev.type == "cpu" and options.all_cores:
-        set_cpu_threads()
+    backend = resolve_backend(options.backend, dev)
+    if options.backend == "auto":
+        progress.note(f"note: detector backend {backend} (the fastest installed; "
+                      f"--backend to choose)")
+    if dev.type == "cpu" and (options.all_cores or options.threads):
+        set_cpu_threads(options.threads)
 
     stats = MapStats()
     t0 = time.perf_counter()
@@ -322,7 +327,10 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
 
     store = PartialStore(partial_dir(out))
     store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
-    detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels)
+    detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels,
+                             make_backend(backend, net.detector, dev, loaded.path,
+                                          options.threads,
+                                          note=lambda m: progress.note(f"note: {m}")))
     progress.start(len(images), sum(len(c.done) for c in store.load_detections())
                    if options.resume else 0)
 

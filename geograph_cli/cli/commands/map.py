@@ -107,6 +107,12 @@ def map_command(
     model: Path = typer.Option(..., "--model", help="Run folder (best.pt / last.pt) or a .pt."),
     out: Path = typer.Option(Path("map.gpkg"), "--out", help="Map file: .gpkg or .geojson."),
     device: str = typer.Option("auto", "--device", help="auto, cpu or cuda."),
+    backend: str = typer.Option(
+        "auto", "--backend",
+        help="What runs the detector network: torch, onnxruntime or openvino (the last two "
+             "from the 'fast' extra); auto: the fastest installed."),
+    threads: int = typer.Option(None, "--threads",
+                                help="CPU threads for the detector (default: every core)."),
     batch_size: int = typer.Option(4, "--batch-size", help="Images per detector batch."),
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
     score_thr: float = typer.Option(0.3, "--score-thr", help="Detection score threshold."),
@@ -192,6 +198,12 @@ def map_command(
     if max_pixels <= 0:
         raise UsageError(f"--max-pixels must be positive (got {max_pixels})")
     _check_targets(out, all_layers, overwrite, resume)
+    from geograph_cli.model.backends import BACKENDS
+
+    if backend not in BACKENDS:
+        raise UsageError(f"--backend must be one of {', '.join(BACKENDS)} (got {backend!r})")
+    if threads is not None:
+        positive("--threads", threads)
 
     from geograph_cli.mapping import options as map_options
     from geograph_cli.mapping.run import MapProgress, map_run
@@ -201,7 +213,8 @@ def map_command(
         batch_size=batch_size, workers=workers, score_thr=score_thr, edge_thr=edge_thr,
         cluster=cluster, merge_radius_m=merge_radius,
         classes=tuple(class_names) if class_names else None, split=split, limit=limit,
-        radius_m=radius, views=views, device=device, all_layers=all_layers, viz=viz,
+        radius_m=radius, views=views, device=device, backend=backend, threads=threads,
+        all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
