@@ -9,6 +9,7 @@ within 1e-3 absolute (logits of magnitude ~10), decoded boxes within 0.01 px, sc
 
 from __future__ import annotations
 
+import importlib.util
 import os
 from pathlib import Path
 
@@ -178,12 +179,13 @@ def test_bad_backend_options_exit_2(cli, city, tmp_path, args, message) -> None:
 
 # --- the cached export ---------------------------------------------------------------
 
-pytest_onnx = pytest.mark.skipif(
-    not (backends_module.is_installed("onnxruntime")
-         or backends_module.is_installed("openvino")),
-    reason="no ONNX runtime installed (pip install 'geograph[fast]')")
+needs_onnx = pytest.mark.skipif(
+    importlib.util.find_spec("onnx") is None,
+    reason="onnx (torch's exporter writes with it) is not installed (pip install "
+           "'geograph[fast]')")
 
 
+@needs_onnx
 def test_export_is_cached_beside_the_checkpoint_by_hash_and_size(tmp_path) -> None:
     model = tiny_model()
     checkpoint = save_tiny_checkpoint(tmp_path / "m.pt", model, ["tree"])
@@ -204,6 +206,7 @@ def test_export_is_cached_beside_the_checkpoint_by_hash_and_size(tmp_path) -> No
     assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["m.pt", first.path.name])
 
 
+@needs_onnx
 def test_read_only_checkpoint_folder_falls_back_to_the_cache_dir(tmp_path, monkeypatch
                                                                  ) -> None:
     model = tiny_model()

@@ -38,7 +38,8 @@ from .export_onnx import INPUT_NAME, cached_detector_onnx
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 # Fastest first on the CPU, measured by benchmarks/backends.py (README, Results).
 FASTEST_FIRST = ("openvino", "onnxruntime", "torch")
-_MODULES = {"onnxruntime": "onnxruntime", "openvino": "openvino"}
+# What each backend imports: the runtime, and onnx, which torch's exporter writes with.
+_MODULES = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "onnx")}
 INSTALL_HINT = "pip install 'geograph[fast]'"
 
 DetectorBackend = Callable[[torch.Tensor], DetectorOutput]
@@ -46,8 +47,7 @@ DetectorBackend = Callable[[torch.Tensor], DetectorOutput]
 
 def is_installed(backend: str) -> bool:
     """Whether backend's runtime can be imported (torch always)."""
-    module = _MODULES.get(backend)
-    return module is None or importlib.util.find_spec(module) is not None
+    return all(importlib.util.find_spec(m) is not None for m in _MODULES.get(backend, ()))
 
 
 def installed_backends() -> list[str]:
