@@ -89,6 +89,16 @@ def test_torch_backend_equals_the_eval_model(images) -> None:
         torch.testing.assert_close(got, want, atol=OUTPUT_ATOL, rtol=1e-4)
 
 
+def test_torch_autocast_gives_float32_outputs_close_to_float32(images) -> None:
+    model = spread_model()
+    want = TorchBackend(model.detector, CPU)(images)
+    got = TorchBackend(model.detector, CPU, autocast=torch.bfloat16)(images)
+    assert got.cls_logits.dtype == torch.float32 and got.features[0].dtype == torch.float32
+    # bfloat16 keeps 8 bits of mantissa: logits of magnitude ~10 move by a few tenths.
+    assert float((got.cls_logits - want.cls_logits).abs().max()) < 1.0
+    assert not torch.equal(got.cls_logits, want.cls_logits)
+
+
 @pytest.mark.parametrize("backend", ONNX_BACKENDS)
 def test_onnx_backend_matches_torch_outputs_and_detections(backend, city, images,
                                                            tmp_path) -> None:
@@ -261,6 +271,19 @@ def test_a_broken_cached_file_is_an_error_naming_it(backend, tmp_path) -> None:
     with pytest.raises(RunError, match="delete it to export it again") as info:
         make_backend(backend, model.detector, CPU, checkpoint, 1)
     assert str(broken) in str(info.value)
+
+
+@pytest.mark.parametrize("backend", ONNX_BACKENDS)
+def test_map_with_a_broken_cached_file_stops_before_writing(backend, cli, city, tmp_path
+                                                            ) -> None:
+    model = tmp_path / "model.pt"
+    model.write_bytes((city.parent / "model.pt").read_bytes())
+    (tmp_path / onnx_cache_name(model, (128, 256))).write_bytes(b"truncated")
+    out = tmp_path / "out" / "m.gpkg"
+    res = cli("map", city, "--model", model, "--out", out, "--backend", backend)
+    assert res.code == 1
+    assert "delete it to export it again" in res.stderr.strip().splitlines()[-1]
+    assert not out.parent.exists() or not any(out.parent.iterdir())
 
 
 def test_user_cache_dir_follows_the_environment(monkeypatch, tmp_path) -> None:

@@ -36,7 +36,7 @@ class MapOptions:
     Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model),
     backend for the detector network ('auto' | 'torch' | 'onnxruntime' | 'openvino',
     model.backends; auto: the fastest installed), threads (CPU threads for it; None: every
-    core).
+    core), precision ('fp32' | 'bf16', the detector's arithmetic).
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
     and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
@@ -90,6 +90,7 @@ class MapOptions:
     all_cores: bool = True
     backend: str = "auto"
     threads: int | None = None
+    precision: str = "fp32"
     all_layers: bool = False
     viz: Path | None = None
     resume: bool = False

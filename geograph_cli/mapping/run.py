@@ -325,12 +325,14 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     stats.add_time("read", time.perf_counter() - t0)
 
-    store = PartialStore(partial_dir(out))
-    store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
+    # The backend (an ONNX export, a runtime that may refuse its file) before any output.
     detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels,
                              make_backend(backend, net.detector, dev, loaded.path,
                                           options.threads,
-                                          note=lambda m: progress.note(f"note: {m}")))
+                                          note=lambda m: progress.note(f"note: {m}"),
+                                          precision=options.precision))
+    store = PartialStore(partial_dir(out))
+    store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
     progress.start(len(images), sum(len(c.done) for c in store.load_detections())
                    if options.resume else 0)
 

@@ -40,6 +40,8 @@ BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
 FASTEST_FIRST = ("openvino", "onnxruntime", "torch")
 # What each backend imports: the runtime, and onnx, which torch's exporter writes with.
 _MODULES = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "onnx")}
+# fp32 everywhere by default; bf16 (AMX / AVX512-BF16 CPUs, CUDA) is asked for explicitly.
+PRECISIONS = ("fp32", "bf16")
 INSTALL_HINT = "pip install 'geograph[fast]'"
 
 DetectorBackend = Callable[[torch.Tensor], DetectorOutput]
@@ -85,13 +87,19 @@ def resolve_backend(name: str, device: torch.device) -> str:
 
 
 class TorchBackend:
-    """The BN-folded network under inference_mode; channels-last on the CPU."""
+    """The BN-folded network under inference_mode; channels-last on the CPU.
+
+    autocast: None (float32) or a dtype (torch.float16 / torch.bfloat16) to run the
+    convolutions in under torch.autocast on the device; the outputs are float32 again.
+    """
 
     name = "torch"
 
-    def __init__(self, net: EfficientDetNet, device: torch.device) -> None:
+    def __init__(self, net: EfficientDetNet, device: torch.device,
+                 autocast: torch.dtype | None = None) -> None:
         self.device = device
         self.channels_last = device.type == "cpu"
+        self.autocast = autocast
         self.net = fuse_for_inference(net).to(device)
         if self.channels_last:
             self.net = self.net.to(memory_format=torch.channels_last)
@@ -101,7 +109,12 @@ class TorchBackend:
         x = images.to(self.device, non_blocking=True)
         if self.channels_last:
             x = x.contiguous(memory_format=torch.channels_last)
-        return self.net(x)
+        if self.autocast is None:
+            return self.net(x)
+        with torch.autocast(self.device.type, dtype=self.autocast):
+            out = self.net(x)
+        return DetectorOutput([f.float() for f in out.features], out.cls_logits.float(),
+                              out.box_deltas.float())
 
 
 def _as_output(arrays: list[np.ndarray], num_levels: int, device: torch.device
@@ -196,16 +209,25 @@ def default_threads() -> int:
 def make_backend(name: str, net: EfficientDetNet, device: torch.device,
                  checkpoint: Path | None = None, threads: int | None = None,
                  cache_dir: Path | None = None,
-                 note: Callable[[str], None] | None = None) -> DetectorBackend:
+                 note: Callable[[str], None] | None = None,
+                 precision: str = "fp32") -> DetectorBackend:
     """The detector backend `name` (already resolved, not 'auto') for net on device.
+
+    precision: 'fp32', or 'bf16' (torch: autocast; OpenVINO: its bf16 inference; ONNX
+    Runtime has no bf16 CPU path: RunError). bf16 changes the outputs (PRECISIONS).
 
     The ONNX runtimes need the checkpoint file the net came from: its export is cached
     beside it (export_onnx.cached_detector_onnx); note() hears where, and when it is made.
     threads: intra-op threads of the ONNX runtimes (default every core; torch's own are
     set by the caller with torch.set_num_threads).
     """
+    if precision not in PRECISIONS:
+        raise RunError(f"--precision {precision}: expected one of {', '.join(PRECISIONS)}")
+    if name == "onnxruntime" and precision != "fp32":
+        raise RunError(f"--precision {precision}: ONNX Runtime runs the detector in fp32 "
+                       f"only (use --backend openvino or torch)")
     if name == "torch":
-        return TorchBackend(net, device)
+        return TorchBackend(net, device, torch.bfloat16 if precision == "bf16" else None)
     if checkpoint is None:
         raise ValueError(f"backend {name} needs the checkpoint file to cache its export")
     input_hw = tuple(net.config.image_size)
@@ -220,5 +242,6 @@ def make_backend(name: str, net: EfficientDetNet, device: torch.device,
     if name == "onnxruntime":
         return OnnxRuntimeBackend(cached.path, levels, threads, device)
     if name == "openvino":
-        return OpenVinoBackend(cached.path, levels, threads)
+        return OpenVinoBackend(cached.path, levels, threads,
+                               "bf16" if precision == "bf16" else "f32")
     raise ValueError(f"unknown backend {name!r}")
