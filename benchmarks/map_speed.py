@@ -1,4 +1,4 @@
-"""End-to-end speed of ``geograph map`` on 1024x512 panoramas with the default model.
+"""End-to-end speed of ``geograph map`` on panoramas with the default model (1024x512 input).
 
 Renders a synthetic street of N panoramas, saves a GeoGraph checkpoint of the default
 ``cpu`` preset (EfficientNet-Lite0, BiFPN 64x3, 1024x512 input) with RANDOM weights (speed
@@ -96,6 +96,10 @@ def main() -> None:
             shutil.copy(args.model, model)  # the ONNX cache goes beside this copy
         else:
             make_checkpoint(model, args.max_detections)
+        from geograph_cli.model.checkpoint import load_checkpoint
+
+        height, width = load_checkpoint(model).model_config["detector"]["image_size"]
+        input_size = f"{width}x{height}"
         results = []
         for backend in args.backend:
             extra = ["--backend", backend]
@@ -118,7 +122,7 @@ def main() -> None:
             results.append((backend if not chosen else f"{backend} ({chosen.group(1)})",
                             wall, stage_seconds(done.stdout), done.stdout))
     weights = f"checkpoint {args.model}" if args.model else "random weights"
-    print(f"{args.images} panoramas 1024x512, {weights}, --score-thr {score_thr}, "
+    print(f"{args.images} panoramas, model input {input_size}, {weights}, --score-thr {score_thr}, "
           f"batch {args.batch_size}, {args.workers} worker(s)")
     for backend, wall, seconds, summary in results:
         staged = sum(v for v in seconds.values() if v == v)
