@@ -6,13 +6,13 @@ pyramid features, class logits and box deltas as torch tensors on the backend's 
 decoding, NMS and the anchor-cell features stay in the library, whatever ran the network.
 
 - ``torch``: the BN-folded network (``fuse_for_inference``) under ``torch.inference_mode``,
-  in channels-last memory on the CPU (1.7x faster than contiguous on this project's
-  2-core machine); always available.
+  in channels-last memory on the CPU (393 -> 236 ms at 1024x512 in issue 17's probe on
+  this project's 2-core machine); always available.
 - ``onnxruntime`` and ``openvino``: the ONNX export of the same folded network
   (``export_onnx.cached_detector_onnx``), run with `threads` intra-op threads. ONNX
   Runtime uses its CUDA provider on a CUDA device when that provider is installed;
   OpenVINO runs on the CPU only. OpenVINO compiles one static-shape model per batch size
-  it meets (a static graph is faster than a dynamic one; a map run meets at most two).
+  it meets (a map run meets at most two: its batch size and the last, shorter batch).
 
 ``resolve_backend('auto', device)`` picks the fastest installed for the device
 (``FASTEST_FIRST``, from ``benchmarks/backends.py``); naming a runtime that is not
