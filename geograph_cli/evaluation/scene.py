@@ -29,6 +29,8 @@ from geograph_cli.metrics.reid import SceneEdges, edge_prf, reid_metrics, scene_
 from geograph_cli.model.batch import SceneBatch
 
 if TYPE_CHECKING:  # heavy (torch, geopandas) modules load when a model is evaluated
+    import torch
+
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.data.records import SceneRecord
     from geograph_cli.model.loading import LoadedModel
@@ -71,6 +73,8 @@ class SceneEvaluator:
     groupings: list[SceneEdges] = field(default_factory=list)
     n_objects_seen: int = 0  # predicted objects holding a matched detection
     n_true_seen: int = 0  # true objects with a matched detection
+    # Per true object seen in a scene: the predicted objects holding its detections.
+    objects_of_true: list[int] = field(default_factory=list)
     geo_errors_m: list[float] = field(default_factory=list)
     # (pred_lat, pred_lon, true_lat, true_lon) degrees of each scored object, for plots.
     geo_pairs: list[tuple[float, float, float, float]] = field(default_factory=list)
@@ -119,6 +123,8 @@ class SceneEvaluator:
         matched = det_object >= 0
         self.n_objects_seen += len(np.unique(object_id[matched]))
         self.n_true_seen += len(np.unique(det_object[matched]))
+        for true in np.unique(det_object[matched]):
+            self.objects_of_true.append(len(np.unique(object_id[det_object == true])))
 
     def _add_positions(self, det_object: np.ndarray, object_id: np.ndarray,
                        object_lat: np.ndarray, object_lon: np.ndarray,
@@ -190,13 +196,13 @@ class SceneEvaluator:
 # --- a model on a split (geograph eval --model) -----------------------------------------
 
 
-def load_eval_model(run: Path) -> LoadedModel:
-    """A run folder or checkpoint -> its GeoGraph model on the CPU (model.loading);
-    RunError for a detector-only run."""
+def load_eval_model(run: Path, device: torch.device | None = None) -> LoadedModel:
+    """A run folder or checkpoint -> its GeoGraph model on device (default the CPU;
+    model.loading); RunError for a detector-only run."""
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
 
-    return load_model(run, require=GEOGRAPH_KIND,
+    return load_model(run, device, require=GEOGRAPH_KIND,
                       refusal="a {kind!r} run cannot re-identify or localise; evaluate a run "
                               "trained with --stage all")
 

@@ -33,7 +33,8 @@ class MapOptions:
 
     Input: split (only its images / scenes), limit (the first N images by id), radius_m
     and views (regroup the scenes; defaults 30 m and 4 views for a photo folder).
-    Model: device ('auto' | 'cpu' | 'cuda'), all_cores (every CPU core for the model),
+    Model: device ('auto' | 'cpu' | 'cuda' | 'cuda:N' | 'mps', runtime.pick_device), amp
+    (mixed precision on CUDA, runtime.amp_dtype), all_cores (every CPU core for the model),
     backend for the detector network ('auto' | 'torch' | 'onnxruntime' | 'openvino',
     model.backends; auto: the fastest installed), threads (CPU threads for it; None: every
     core), precision ('fp32' | 'bf16', the detector's arithmetic).
@@ -57,6 +58,8 @@ class MapOptions:
     Output: all_layers (GeoJSON: a file per layer), viz (a folder of scene pictures),
     resume (continue OUT.partial/), overwrite.
     max_pixels: images whose header claims more pixels are skipped and counted.
+    command_line: the command that asked for the run, recorded in the map (None: this
+    process's arguments).
     """
 
     batch_size: int = 4
@@ -87,6 +90,7 @@ class MapOptions:
     radius_m: float | None = None
     views: int | None = None
     device: str = "auto"
+    amp: bool = False
     all_cores: bool = True
     backend: str = "auto"
     threads: int | None = None
@@ -96,6 +100,7 @@ class MapOptions:
     resume: bool = False
     overwrite: bool = False
     max_pixels: int = DEFAULT_MAX_PIXELS
+    command_line: str | None = None  # provenance only (the map's meta table)
 
     def for_model(self, config: GeoGraphConfig | None = None) -> MapOptions:
         """These options with edge_thr and cluster that were left None set to the model's

@@ -93,15 +93,17 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
             detect: Callable[[Sequence[int]], Any], scorer_for: Callable[..., EdgeScorer],
             localise: Callable[..., DetectionPlaces], store: PartialStore,
             options: MapOptions, feature_dim: int, stats: MapStats | None = None,
-            issue: Issue | None = None) -> MapResult:
+            issue: Issue | None = None, progress: MapProgress | None = None) -> MapResult:
     """Stages A, B and C over a run's images and scenes, with partial results in store.
 
     detect(indices) -> DetectChunks (Stage A); scorer_for(table, frame) -> EdgeScorer and
     localise(table, frame) -> DetectionPlaces (Stage B); both are injectable so the stages
-    can be driven by a model or, in tests, by ground truth.
+    can be driven by a model or, in tests, by ground truth. progress hears the end of
+    detect and the stages after it (MapProgress.begin / end).
     """
     stats = stats or MapStats()
     issue = issue or (lambda message: None)
+    progress = progress or MapProgress()
     options = options.for_model()  # edge_thr / cluster left None: GeoGraphConfig's defaults
     frame = map_frame(images)
     table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
@@ -112,6 +114,8 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     stats.detections = len(table)
     if len(table) == 0 and stats.mapped_images:
         issue("no detections in any image (try a lower --score-thr)")
+    progress.end("detect", f"{stats.mapped_images} image(s), {stats.detections} detection(s)")
+    progress.begin("associate")
 
     t0 = time.perf_counter()
     scenes_ok = [[i for i in s if ok[i]] for s in scenes]
@@ -143,22 +147,41 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     for message in store.take_dropped():
         issue(message)
     stats.add_time("associate", t1 - t0)
+    progress.end("associate", f"{len(table)} detection(s) -> {len(fused.east)} object(s)")
     if stats.capped:
         issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
               f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
               "highest-scoring boxes) were kept")
+    return complete_map(labels, fused, table, places, images, ok, frame, classes, options,
+                        stats, issue, t1, progress)
+
+
+def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
+                 places: DetectionPlaces, images: MapImages, ok: np.ndarray,
+                 frame: LocalFrame, classes: list[str], options: MapOptions, stats: MapStats,
+                 issue: Issue, t1: float, progress: MapProgress | None = None) -> MapResult:
+    """After association and fusion: refinement (if asked), evidence scores and
+    --min-views; t1 is when association ended (fusion counts as merge time)."""
+    progress = progress or MapProgress()
     shifts = None
     if options.refine and len(fused.east):
         t2 = time.perf_counter()
         stats.add_time("merge", t2 - t1)
+        progress.begin("refine")
         labels, fused, places, shifts = refine_stage(labels, fused, table, places, images,
                                                      options, stats, issue)
         t1 = time.perf_counter()
         stats.add_time("refine", t1 - t2)
+        progress.end("refine", f"cameras moved {stats.camera_shift_m:.2f} m on average, "
+                               f"{stats.refine_outliers} outlier detection(s)")
+    progress.begin("merge")
+    before = len(fused.east)
     labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options,
                                    None if shifts is None else shifts[0])
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
+    progress.end("merge", f"{stats.objects} object(s) ({before - stats.objects} seen in fewer "
+                          f"than {options.min_views} image(s) dropped)")
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
     return MapResult(images, ok, table, places, labels, fused, frame, classes, stats,
                      *(shifts or (None, None)))
@@ -245,10 +268,19 @@ def check_classes(wanted: Sequence[str] | None, classes: Sequence[str]) -> list[
 class MapProgress:
     """What a map run reports as it goes; the defaults report nothing.
 
-    start(total, done): the detector is about to run on total images, done of them already
-    (a resumed run); advance(count): count more images detected; issue(message): one
-    problem (a skipped image, a scene of one view); note(message): information.
+    begin(stage, total) / end(stage, summary): a stage ('read', 'associate', 'refine',
+    'merge', 'write'; total None: size unknown) starts / ends, summary its counts in
+    words; start(total, done): the detect stage begins on total images, done of them
+    already (a resumed run), advance(count): count more images detected, end('detect', ...)
+    closes it; issue(message): one problem (a skipped image, a scene of one view);
+    note(message): information.
     """
+
+    def begin(self, stage: str, total: int | None = None) -> None:
+        pass
+
+    def end(self, stage: str, summary: str) -> None:
+        pass
 
     def start(self, total: int, done: int) -> None:
         pass
@@ -265,43 +297,48 @@ class MapProgress:
 
 @dataclass
 class MapRun:
-    """A finished map run: the result, the files written and the scene pictures made."""
+    """A finished map run: the result, the files written and the scene pictures made
+    (under torchrun, also what each rank did)."""
 
-    result: MapResult
+    result: MapResult | None  # None on the ranks other than 0 of a torchrun run
     written: list[Path]
     viz_count: int | None = None
     stats: MapStats = field(default_factory=MapStats)
+    main: bool = True  # the process that wrote the map (rank 0) prints the summary
+    ranks: list[Any] = field(default_factory=list)  # mapping.distributed.RankReport each
 
 
-def map_run(src: Path, model: Path, out: Path, options: MapOptions,
-            progress: MapProgress | None = None) -> MapRun:
-    """Map the posed images of src (a photo folder or a prepared DATA) with the model of
-    a run folder or .pt, write the layers to out (.gpkg / .geojson) and return the run.
+@dataclass
+class MapSetup:
+    """What a map run starts from: the loaded model, the options with the model's
+    defaults, the --class labels kept, the input (records, scenes, notes) and its images."""
 
-    The checkpoint is checked before any work (RunError); an unknown --class is a
-    UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
-    removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
-    """
-    from geograph_cli.export.vector import write_layers
-    from geograph_cli.mapping.associate import ModelEdgeScorer
-    from geograph_cli.mapping.detect import BatchDetector, detect_images
+    loaded: Any  # model.loading.LoadedModel
+    options: MapOptions
+    keep_labels: list[int] | None
+    inputs: Any  # mapping.input.MapInput
+    images: MapImages
+    stats: MapStats
+    backend: str = "torch"  # what runs the detector network (model.backends)
+    device: Any = None  # torch.device the model is on
+
+
+def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress,
+              dev: Any, threads: int | None = None) -> MapSetup:
+    """Load the model on dev (checked before any work: RunError) and read the input's
+    poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
+    usable image a DataError. threads: CPU threads for the model (None: every core)."""
     from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
-    from geograph_cli.mapping.layers import map_layers
-    from geograph_cli.mapping.localize import localise_detections
-    from geograph_cli.mapping.store import partial_dir, run_manifest
-    from geograph_cli.mapping.viz import write_map_viz
-    from geograph_cli.model.backends import make_backend, resolve_backend
+    from geograph_cli.model.backends import resolve_backend
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
-    from geograph_cli.runtime import DistributedContext, pick_device, set_cpu_threads
+    from geograph_cli.runtime import set_cpu_threads
 
-    progress = progress or MapProgress()
-    dev = pick_device(options.device, DistributedContext())
     # Checkpoint problems stop here, before any work.
     loaded = load_model(model, dev, require=GEOGRAPH_KIND,
                         refusal="a {kind!r}-only checkpoint; map needs a model trained end "
                                 "to end (geograph train --stage all)")
-    net, cfg = loaded.model, loaded.config
+    cfg = loaded.config
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
     backend = resolve_backend(options.backend, dev)
@@ -309,10 +346,11 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
         progress.note(f"note: detector backend {backend} (the fastest installed; "
                       f"--backend to choose)")
     if dev.type == "cpu" and (options.all_cores or options.threads):
-        set_cpu_threads(options.threads)
+        set_cpu_threads(options.threads or threads)
 
     stats = MapStats()
     t0 = time.perf_counter()
+    progress.begin("read")
     inputs = read_map_input(src, options.split, options.limit, options.radius_m, options.views,
                             max_pixels=options.max_pixels)
     for note in inputs.notes:
@@ -324,41 +362,95 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
     require_images(inputs, src)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     stats.add_time("read", time.perf_counter() - t0)
+    progress.end("read", f"{len(images)} image(s) in {len(inputs.scenes)} scene(s), "
+                         f"{len(inputs.skipped)} skipped")
+    return MapSetup(loaded, options, keep_labels, inputs, images, stats, backend, dev)
 
-    # The backend (an ONNX export, a runtime that may refuse its file) before any output.
-    detector = BatchDetector(net, options.score_thr, options.nms_iou, keep_labels,
-                             make_backend(backend, net.detector, dev, loaded.path,
-                                          options.threads,
+
+def image_detector(setup: MapSetup, progress: MapProgress, stats: MapStats
+                   ) -> Callable[[Sequence[int]], Any]:
+    """detect(indices) -> DetectChunks of those images (Stage A), reporting progress and
+    adding read / detect times to stats."""
+    from geograph_cli.mapping.detect import BatchDetector, detect_images
+    from geograph_cli.model.backends import make_backend
+
+    options, net = setup.options, setup.loaded.model
+    # The backend (an ONNX export, a runtime that may refuse its file) is made here, so
+    # map_run calls this before it opens any output.
+    detector = BatchDetector(net, options.score_thr, options.nms_iou, setup.keep_labels,
+                             make_backend(setup.backend, net.detector, setup.device,
+                                          setup.loaded.path, options.threads,
                                           note=lambda m: progress.note(f"note: {m}"),
                                           precision=options.precision))
+
+    def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
+        return detect_images(detector, setup.images, indices, options.batch_size,
+                             options.workers, options.chunk_images,
+                             on_progress=progress.advance, timer=stats.add_time,
+                             max_pixels=options.max_pixels)
+
+    return detect
+
+
+def map_run(src: Path, model: Path, out: Path, options: MapOptions,
+            progress: MapProgress | None = None) -> MapRun:
+    """Map the posed images of src (a photo folder or a prepared DATA) with the model of
+    a run folder or .pt, write the layers to out (.gpkg / .geojson) and return the run.
+
+    The checkpoint is checked before any work (RunError); an unknown --class is a
+    UsageError; no usable image is a DataError. Partial results go to OUT.partial/ and are
+    removed when the map is written; a KeyboardInterrupt leaves them for options.resume.
+    One process: under torchrun, mapping.distributed.launched_map_run splits the run.
+    """
+    from geograph_cli.export.vector import write_layers
+    from geograph_cli.mapping.associate import ModelEdgeScorer
+    from geograph_cli.mapping.layers import map_layers
+    from geograph_cli.mapping.localize import localise_detections
+    from geograph_cli.mapping.provenance import map_tables
+    from geograph_cli.mapping.store import partial_dir, refuse_single_process_resume, run_manifest
+    from geograph_cli.mapping.viz import write_map_viz
+    from geograph_cli.runtime import DistributedContext, amp_dtype, amp_note, autocast, pick_device
+
+    progress = progress or MapProgress()
+    dev = pick_device(options.device, DistributedContext())
+    amp = amp_dtype(dev, options.amp)
+    if amp_note(dev, options.amp):
+        progress.note(f"note: {amp_note(dev, options.amp)}")
+    setup = setup_map(src, model, options, progress, dev)
+    net, cfg, options = setup.loaded.model, setup.loaded.config, setup.options
+    inputs, images, stats = setup.inputs, setup.images, setup.stats
+
+    if options.resume:
+        refuse_single_process_resume(partial_dir(out))
+    detect = image_detector(setup, progress, stats)  # before any output: it may fail
     store = PartialStore(partial_dir(out))
-    store.open(run_manifest(loaded.path, images, inputs.scenes, options), options.resume)
+    store.open(run_manifest(setup.loaded.path, images, inputs.scenes, options), options.resume)
     progress.start(len(images), sum(len(c.done) for c in store.load_detections())
                    if options.resume else 0)
 
-    def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
-        return detect_images(detector, images, indices, options.batch_size, options.workers,
-                             options.chunk_images, on_progress=progress.advance,
-                             timer=stats.add_time, max_pixels=options.max_pixels)
-
-    result = run_map(
-        images, inputs.scenes, loaded.classes, detect,
-        lambda table, frame: ModelEdgeScorer(net, images, table, frame),
-        lambda table, frame: localise_detections(net, images, table, frame),
-        store, options, cfg.detector.fpn_channels, stats, progress.issue)
+    with autocast(dev, amp):  # the model's forwards in mixed precision (--amp on CUDA)
+        result = run_map(
+            images, inputs.scenes, setup.loaded.classes, detect,
+            lambda table, frame: ModelEdgeScorer(net, images, table, frame),
+            lambda table, frame: localise_detections(net, images, table, frame),
+            store, options, cfg.detector.fpn_channels, stats, progress.issue, progress)
     for message in single_view_messages(
             [[i for i in s if result.ok_image[i]] for s in inputs.scenes], inputs.scene_names,
             images):
         progress.issue(message)
 
     t1 = time.perf_counter()
+    progress.begin("write")
     written = write_layers(out, map_layers(result),
                            overwrite=options.overwrite or options.resume,
-                           all_layers=options.all_layers)
+                           all_layers=options.all_layers,
+                           tables=map_tables(src, setup.loaded.path, options,
+                                             setup.loaded.classes))
     viz_count = None
     if options.viz is not None:
         viz_count = write_map_viz(result, inputs.scenes, inputs.scene_names, options.viz,
                                   progress.issue)
     stats.add_time("write", time.perf_counter() - t1)
+    progress.end("write", f"{stats.objects} object(s) to {', '.join(str(p) for p in written)}")
     store.remove()
     return MapRun(result, written, viz_count, stats)

@@ -25,13 +25,21 @@ from geograph_cli.model.checkpoint import LAST_NAME, load_checkpoint, resolve_ch
 from geograph_cli.model.geograph import GeoGraphConfig
 from geograph_cli.runtime import (
     DistributedContext,
+    amp_dtype,
+    amp_note,
     close_distributed,
     init_distributed,
     pick_device,
 )
 from geograph_cli.training.loop import TrainConfig, Trainer, TrainResult, seed_everything
 from geograph_cli.training.samples import AugmentConfig, SceneDataset
-from geograph_cli.training.tasks import DetectorTask, GeoGraphTask, build_task
+from geograph_cli.training.tasks import (
+    ASSOCIATION_STAGE,
+    AssociationTask,
+    DetectorTask,
+    GeoGraphTask,
+    build_task,
+)
 
 if TYPE_CHECKING:
     from geograph_cli.data.index import PreparedDataset
@@ -51,9 +59,10 @@ class TrainJob:
     train: TrainConfig
     device: str = "auto"
     weights: str | None = None  # backbone weights file (None: the packaged ones)
-    init_detector: Path | None = None  # a detector-stage run to start stage 'all' from
+    init_detector: Path | None = None  # a detector-stage run for stage 'all' / 'association'
     resume: bool = False  # continue OUT/last.pt with its own configs
     max_pixels: int | None = DEFAULT_MAX_PIXELS  # larger images are skipped and counted
+    amp: bool = False  # mixed precision on CUDA (runtime.amp_dtype); ignored elsewhere
 
 
 def scene_datasets(dataset: PreparedDataset, cfg: TrainConfig, input_hw: tuple[int, int],
@@ -91,6 +100,8 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
     init_distributed(ctx)
     try:
         dev = pick_device(job.device, ctx)
+        if amp_note(dev, job.amp):
+            note(f"note: {amp_note(dev, job.amp)}")
         task: DetectorTask | GeoGraphTask
         if job.resume:
             # The run's own configs rebuild its model; only the budgets may change.
@@ -105,12 +116,24 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             cfg = replace(saved, epochs=cfg.epochs, max_steps=cfg.max_steps,
                           time_budget_s=cfg.time_budget_s, workers=cfg.workers)
             task = build_task(ckpt.model_kind, ckpt.model_config, ckpt.classes,
-                              load_weights=False, seed=saved.seed)
+                              load_weights=False, seed=saved.seed, stage=saved.stage,
+                              cache_outputs=not saved.augment.any(),
+                              calibrate_edges=saved.calibrate_edges)
             det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
         elif cfg.stage == "detector":
             task = DetectorTask(det_cfg, classes, job.weights)
         else:
-            task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed)
+            if cfg.stage == ASSOCIATION_STAGE and job.init_detector is None:
+                raise RunError("stage 'association' trains on a frozen detector: give "
+                               "--init-detector RUN (a `geograph train --stage detector` run)")
+            if cfg.stage == ASSOCIATION_STAGE:
+                # Unaugmented images give the same detector output every epoch: keep it.
+                task = AssociationTask(job.model, classes, job.weights, seed=cfg.seed,
+                                       cache_outputs=not cfg.augment.any(),
+                                       calibrate_edges=cfg.calibrate_edges)
+            else:
+                task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed,
+                                    calibrate_edges=cfg.calibrate_edges)
             if job.init_detector is not None:
                 source = resolve_checkpoint(job.init_detector)
                 task.init_detector(load_checkpoint(source), str(source))
@@ -119,7 +142,7 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                                             job.max_pixels)
         trainer = Trainer(task, cfg, train_set, val_set, job.out, dev, ctx,
                           progress=progress if ctx.is_main else None,
-                          extra={"classes": classes})
+                          extra={"classes": classes}, amp=amp_dtype(dev, job.amp))
         if job.resume:
             trainer.resume_from(job.out / LAST_NAME)
             note(f"resuming from epoch {trainer.epoch}, step {trainer.step}")
@@ -129,6 +152,26 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
                  "train": cfg.to_dict(), "classes": classes, "data": str(job.data)}, indent=2))
         note(f"training stage '{job.train.stage}' on {len(train_set)} scenes "
              f"({len(val_set)} for validation) on {dev}")
-        return trainer.fit()
+        result = trainer.fit()
+        if ctx.is_main:
+            write_curves(trainer.log.rows(), job.out / CURVES_NAME, warn)
+        return result
     finally:
         close_distributed()
+
+
+CURVES_NAME = "curves.png"
+
+
+def write_curves(rows: list[dict[str, Any]], path: Path, warn: Say = print) -> Path | None:
+    """RUN/curves.png from the run's log rows (export.plots.training_curves); a figure
+    that cannot be drawn or written is a warning, never a failed run. None: not written."""
+    from geograph_cli.export.plots import training_curves
+
+    if not rows:
+        return None
+    try:
+        return training_curves(rows, path, f"Training curves of {path.parent.name}")
+    except (RunError, ValueError) as exc:
+        warn(f"{path}: training curves not drawn: {exc}")
+        return None
