@@ -62,6 +62,7 @@ def test_the_cli_spelling_of_library_choices_matches_the_library() -> None:
     from geograph_cli.mapping.associate import EDGE_SOURCES
     from geograph_cli.mapping.options import ASSOCIATIONS, OBJECT_SCORES
     from geograph_cli.mapping.windows import EDGE_AGGREGATIONS
+    from geograph_cli.model.backends import BACKENDS
     from geograph_cli.model.config import PRESETS
     from geograph_cli.model.gnn import EDGE_HEADS
     from geograph_cli.model.metadata import METADATA_KINDS
@@ -69,7 +70,8 @@ def test_the_cli_spelling_of_library_choices_matches_the_library() -> None:
     pairs = [(options.Cluster, CLUSTER_METHODS), (options.EdgeSource, EDGE_SOURCES),
              (options.Association, ASSOCIATIONS), (options.ObjectScore, OBJECT_SCORES),
              (options.EdgeAggregate, EDGE_AGGREGATIONS), (options.EdgeHead, EDGE_HEADS),
-             (options.Metadata, METADATA_KINDS), (options.Preset, PRESETS)]
+             (options.Metadata, METADATA_KINDS), (options.Preset, PRESETS),
+             (options.Backend, BACKENDS)]
     for literal, values in pairs:
         assert set(get_args(literal)) == set(values), (literal, values)
     # The default of each comes first where the library says so.

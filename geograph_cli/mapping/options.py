@@ -34,7 +34,10 @@ class MapOptions:
     Input: split (only its images / scenes), limit (the first N images by id), radius_m
     and views (regroup the scenes; defaults 30 m and 4 views for a photo folder).
     Model: device ('auto' | 'cpu' | 'cuda' | 'cuda:N' | 'mps', runtime.pick_device), amp
-    (mixed precision on CUDA, runtime.amp_dtype), all_cores (every CPU core for the model).
+    (mixed precision on CUDA, runtime.amp_dtype), all_cores (every CPU core for the model),
+    backend for the detector network ('auto' | 'torch' | 'onnxruntime' | 'openvino',
+    model.backends; auto: the fastest installed), threads (CPU threads for it; None: every
+    core), precision ('fp32' | 'bf16', the detector's arithmetic).
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
     and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
@@ -89,6 +92,9 @@ class MapOptions:
     device: str = "auto"
     amp: bool = False
     all_cores: bool = True
+    backend: str = "auto"
+    threads: int | None = None
+    precision: str = "fp32"
     all_layers: bool = False
     viz: Path | None = None
     resume: bool = False

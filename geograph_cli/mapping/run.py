@@ -319,6 +319,8 @@ class MapSetup:
     inputs: Any  # mapping.input.MapInput
     images: MapImages
     stats: MapStats
+    backend: str = "torch"  # what runs the detector network (model.backends)
+    device: Any = None  # torch.device the model is on
 
 
 def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress,
@@ -327,6 +329,7 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
     usable image a DataError. threads: CPU threads for the model (None: every core)."""
     from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
+    from geograph_cli.model.backends import resolve_backend
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
     from geograph_cli.runtime import set_cpu_threads
@@ -338,8 +341,12 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     cfg = loaded.config
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
-    if dev.type == "cpu" and options.all_cores:
-        set_cpu_threads(threads)
+    backend = resolve_backend(options.backend, dev)
+    if options.backend == "auto":
+        progress.note(f"note: detector backend {backend} (the fastest installed; "
+                      f"--backend to choose)")
+    if dev.type == "cpu" and (options.all_cores or options.threads):
+        set_cpu_threads(options.threads or threads)
 
     stats = MapStats()
     t0 = time.perf_counter()
@@ -357,7 +364,7 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     stats.add_time("read", time.perf_counter() - t0)
     progress.end("read", f"{len(images)} image(s) in {len(inputs.scenes)} scene(s), "
                          f"{len(inputs.skipped)} skipped")
-    return MapSetup(loaded, options, keep_labels, inputs, images, stats)
+    return MapSetup(loaded, options, keep_labels, inputs, images, stats, backend, dev)
 
 
 def image_detector(setup: MapSetup, progress: MapProgress, stats: MapStats
@@ -365,10 +372,16 @@ def image_detector(setup: MapSetup, progress: MapProgress, stats: MapStats
     """detect(indices) -> DetectChunks of those images (Stage A), reporting progress and
     adding read / detect times to stats."""
     from geograph_cli.mapping.detect import BatchDetector, detect_images
+    from geograph_cli.model.backends import make_backend
 
-    options = setup.options
-    detector = BatchDetector(setup.loaded.model, options.score_thr, options.nms_iou,
-                             setup.keep_labels)
+    options, net = setup.options, setup.loaded.model
+    # The backend (an ONNX export, a runtime that may refuse its file) is made here, so
+    # map_run calls this before it opens any output.
+    detector = BatchDetector(net, options.score_thr, options.nms_iou, setup.keep_labels,
+                             make_backend(setup.backend, net.detector, setup.device,
+                                          setup.loaded.path, options.threads,
+                                          note=lambda m: progress.note(f"note: {m}"),
+                                          precision=options.precision))
 
     def detect(indices: Sequence[int]):  # type: ignore[no-untyped-def]
         return detect_images(detector, setup.images, indices, options.batch_size,
@@ -409,11 +422,11 @@ def map_run(src: Path, model: Path, out: Path, options: MapOptions,
 
     if options.resume:
         refuse_single_process_resume(partial_dir(out))
+    detect = image_detector(setup, progress, stats)  # before any output: it may fail
     store = PartialStore(partial_dir(out))
     store.open(run_manifest(setup.loaded.path, images, inputs.scenes, options), options.resume)
     progress.start(len(images), sum(len(c.done) for c in store.load_detections())
                    if options.resume else 0)
-    detect = image_detector(setup, progress, stats)
 
     with autocast(dev, amp):  # the model's forwards in mixed precision (--amp on CUDA)
         result = run_map(

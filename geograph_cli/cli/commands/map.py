@@ -11,6 +11,7 @@ from geograph_cli.cli.invocation import command_line
 from geograph_cli.cli.options import (
     AmpOption,
     Association,
+    Backend,
     Cluster,
     DeviceOption,
     EdgeAggregate,
@@ -104,6 +105,12 @@ def map_command(
                                   ".kml (objects; --all-layers: a file per layer)."),
     device: DeviceOption = "auto",
     amp: AmpOption = False,
+    backend: Backend = typer.Option(
+        "auto", "--backend",
+        help="What runs the detector network (onnxruntime, openvino: the 'fast' extra); "
+             "auto: the fastest installed."),
+    threads: int = typer.Option(None, "--threads",
+                                help="CPU threads for the detector (default: every core)."),
     batch_size: int = typer.Option(4, "--batch-size", help="Images per detector batch."),
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
     score_thr: float = typer.Option(0.3, "--score-thr", help="Detection score threshold."),
@@ -185,6 +192,8 @@ def map_command(
     if max_pixels <= 0:
         raise UsageError(f"--max-pixels must be positive (got {max_pixels})")
     _check_targets(out, all_layers, overwrite, resume)
+    if threads is not None:
+        positive("--threads", threads)
 
     if model is None:
         from geograph_cli.model.runs import default_model
@@ -202,7 +211,8 @@ def map_command(
         batch_size=batch_size, workers=workers, score_thr=score_thr, edge_thr=edge_thr,
         cluster=cluster, merge_radius_m=merge_radius,
         classes=tuple(class_names) if class_names else None, split=split, limit=limit,
-        radius_m=radius, views=views, device=device, amp=amp, all_layers=all_layers, viz=viz,
+        radius_m=radius, views=views, device=device, amp=amp, backend=backend,
+        threads=threads, all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
