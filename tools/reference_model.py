@@ -1,8 +1,9 @@
 """Rebuild the reference model that ships in the package (geograph_cli/model/reference/).
 
 Every step is a `geograph` command, run as a user would type it and printed before it
-runs, from fixed seeds and step counts (no wall-time budget), so the same commands give
-the same model on the same CPU build of torch:
+runs, from fixed seeds and step counts (no wall-time budget), so that the same commands
+on the same CPU build of torch repeat the same training (README, "The reference model",
+says what of that was checked):
 
     python tools/reference_model.py --work ref-build/
 
@@ -10,13 +11,13 @@ the same model on the same CPU build of torch:
 2. the detector alone at 512x256 input from the packaged ImageNet backbone, 169 steps
    (the shipped detector was trained with --epochs 10 --minutes 20, which stopped it at
    step 169, in epoch 8; --max-steps 169 replays the same steps from the same seed);
-3. the dataset regrouped so that every image seeds a scene of its nearest cameras (more,
-   overlapping training graphs for the GNN);
-4. the association stage: GNN, edge head and geo net on the frozen detector, 6 epochs,
-   unaugmented (so the detector's outputs are computed once and cached);
-5. the best checkpoint of 4, cast to fp16 without optimiser state, written to --dest.
+3. the association stage: GNN, edge head and geo net on the frozen detector, 25 epochs
+   of the dataset's 48 training scenes (600 steps), unaugmented, so the detector's
+   outputs are computed once and cached;
+4. the best checkpoint of 3 (by validation group F1), cast to fp16 without optimiser
+   state, written to --dest.
 
-About 40 CPU-minutes on 2 idle cores (README, "The reference model").
+About 30 CPU-minutes on 2 idle cores (README, "The reference model").
 """
 
 from __future__ import annotations
@@ -43,7 +44,7 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="folder for the city and runs")
     ap.add_argument("--dest", type=Path, default=DEFAULT_DEST, help="the fp16 checkpoint")
-    ap.add_argument("--from-step", type=int, default=1, choices=range(1, 6),
+    ap.add_argument("--from-step", type=int, default=1, choices=range(1, 5),
                     help="skip the steps before this one (their outputs exist)")
     args = ap.parse_args()
     work = args.work
@@ -57,10 +58,9 @@ def main() -> None:
         lambda: geograph("train", "--stage", "detector", "--data", data, "--out", detector,
                          "--image-size", SIZE, "--scenes-per-batch", 2, "--epochs", 10,
                          "--max-steps", 169, "--seed", 0, "--workers", 1),
-        lambda: geograph("group", data, "--all", "--radius", 30, "--views", 4),
         lambda: geograph("train", "--stage", "association", "--data", data, "--out",
                          association, "--init-detector", detector, "--image-size", SIZE,
-                         "--scenes-per-batch", 2, "--epochs", 6, "--seed", 0, "--workers", 1,
+                         "--scenes-per-batch", 2, "--epochs", 25, "--seed", 0, "--workers", 1,
                          "--no-augment"),
         lambda: write_reference(association, args.dest),
     ]
