@@ -177,7 +177,7 @@ def test_a_runtime_that_is_missing_or_cannot_run_there_is_a_one_line_error(
 
 
 @pytest.mark.parametrize(("args", "message"), [
-    (["--backend", "tensorrt"], "--backend must be one of auto, torch, onnxruntime, openvino"),
+    (["--backend", "tensorrt"], "'tensorrt' is not one of 'auto', 'torch', 'onnxruntime'"),
     (["--threads", "0"], "--threads must be positive"),
 ])
 def test_bad_backend_options_exit_2(cli, city, tmp_path, args, message) -> None:

@@ -114,10 +114,9 @@ def demo(
     paths["eval.json"] = out / "eval.json"
     for p in written:
         paths[f"plot {p.stem}"] = p
-    split = "test split" if train else "whole city"
+    where = "the demo city's test split" if train else "the whole demo city"
     print_table(methods_table(result.summaries, None,
-                              f"GeoGraph on the demo city's {split} "
-                              f"({result.model_eval.n_scenes} scenes)"))
+                              f"GeoGraph on {where} ({result.model_eval.n_scenes} scenes)"))
     if result.map_eval is not None:
         print_table(map_table(result.map_eval, f"map {result.paths['map'].name} vs the truth"))
     if len(result.map_evals) > 1:
