@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import argparse
 import importlib.util
-import statistics
 import sys
 import tempfile
 import time
@@ -40,6 +39,9 @@ from geograph_cli.model.backends import OnnxRuntimeBackend, OpenVinoBackend, Tor
 from geograph_cli.model.config import detector_preset
 from geograph_cli.model.detector import EfficientDetNet
 from geograph_cli.model.export_onnx import export_detector_onnx
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))  # its sibling benchmark scripts
+from detector_vs_effdet import interleaved_median_ms  # noqa: E402 - after the path entry
 
 SIZES = {"1024x512": (512, 1024), "512x256": (256, 512)}
 
@@ -63,21 +65,6 @@ def our_net(hw: tuple[int, int]) -> EfficientDetNet:
     config = detector_preset("cpu", num_classes=1, image_size=hw)
     config = type(config).from_dict({**config.to_dict(), "pretrained": False})
     return EfficientDetNet(config).eval()
-
-
-def interleaved_median_ms(fns: dict[str, Callable[[], object]], runs: int,
-                          warmup: int) -> dict[str, float]:
-    """Median ms of each callable, run round-robin so load spikes hit all."""
-    for _ in range(warmup):
-        for fn in fns.values():
-            fn()
-    times: dict[str, list[float]] = {name: [] for name in fns}
-    for _ in range(runs):
-        for name, fn in fns.items():
-            start = time.perf_counter()
-            fn()
-            times[name].append((time.perf_counter() - start) * 1000.0)
-    return {name: statistics.median(t) for name, t in times.items()}
 
 
 def variants(hw: tuple[int, int], batch: int, threads: int, folder: Path, compile_: bool

@@ -13,6 +13,7 @@ from __future__ import annotations
 import contextlib
 import os
 import signal
+import tempfile
 import threading
 from collections.abc import Iterator
 from pathlib import Path
@@ -68,3 +69,18 @@ def deferred_interrupts() -> Iterator[None]:
                 handler(signum, None)
             elif handler == signal.SIG_DFL:
                 signal.raise_signal(signum)
+
+
+def write_bytes_atomically(path: Path | str, data: bytes) -> None:
+    """Write data to path through a temporary file beside it and a rename, with the
+    permissions open() would give (the umask); the parent folder is made. OSError as is."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as fh:
+            fh.write(data)
+        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
+        os.replace(tmp, path)
+    finally:
+        Path(tmp).unlink(missing_ok=True)

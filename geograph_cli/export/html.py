@@ -18,15 +18,13 @@ with any script error or blocked load.
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 from urllib.parse import urlsplit
 
 from geograph_cli.errors import RunError, UsageError
-from geograph_cli.files import apply_umask
+from geograph_cli.files import write_bytes_atomically
 
 # Score bins and colours: the same as the QGIS style (export.qgis).
 SCORE_EDGES = (0.2, 0.4, 0.6, 0.8)
@@ -264,15 +262,7 @@ def write_map_page(path: Path, data: PageData, tiles: str | None = None,
     path = Path(path)
     text = map_page_html(data, tiles, attribution)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "w", encoding="utf-8") as fh:
-                fh.write(text)
-            apply_umask(tmp, directory=False)
-            os.replace(tmp, path)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+        write_bytes_atomically(path, text.encode("utf-8"))
     except OSError as exc:
         raise RunError(f"could not write {path}: {exc.strerror or exc}") from exc
     return path

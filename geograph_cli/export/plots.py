@@ -23,8 +23,6 @@ from __future__ import annotations
 
 import io
 import math
-import os
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 from typing import Any
@@ -32,7 +30,7 @@ from typing import Any
 import numpy as np
 
 from geograph_cli.errors import RunError
-from geograph_cli.files import apply_umask
+from geograph_cli.files import write_bytes_atomically
 from geograph_cli.geometry import LocalFrame
 
 # A colour-blind-safe palette (Okabe-Ito), as hex.
@@ -60,15 +58,7 @@ def save_figure(fig: Any, path: Path) -> Path:
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png", dpi=DPI)
     try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as fh:
-                fh.write(buffer.getvalue())
-            apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
-            os.replace(tmp, path)
-        finally:
-            Path(tmp).unlink(missing_ok=True)
+        write_bytes_atomically(path, buffer.getvalue())
     except OSError as exc:
         raise RunError(f"could not write {path}: {exc.strerror or exc}") from exc
     return path

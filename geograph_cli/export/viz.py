@@ -7,15 +7,13 @@ a wrong association shows as one colour on two different trees.
 from __future__ import annotations
 
 import colorsys
-import os
-import tempfile
 from collections.abc import Sequence
 from pathlib import Path
 
 import cv2
 import numpy as np
 
-from geograph_cli.files import apply_umask
+from geograph_cli.files import write_bytes_atomically
 
 GOLDEN = 0.618033988749895
 
@@ -60,16 +58,7 @@ def write_jpeg(path: Path, rgb: np.ndarray, quality: int = 88) -> None:
                             [cv2.IMWRITE_JPEG_QUALITY, quality])
     if not ok:
         raise OSError(f"could not encode {path}")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as fh:
-            fh.write(data.tobytes())
-        apply_umask(tmp, directory=False)  # mkstemp's 0600 -> what open() would give
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
+    write_bytes_atomically(path, data.tobytes())
 
 
 def safe_name(text: str) -> str:
