@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import shutil
 import signal
 import tempfile
 import threading
@@ -84,3 +85,27 @@ def write_bytes_atomically(path: Path | str, data: bytes) -> None:
         os.replace(tmp, path)
     finally:
         Path(tmp).unlink(missing_ok=True)
+
+
+def swap_folder_into_place(staging: Path, out: Path, old_prefix: str) -> None:
+    """Rename the folder staging to out; an existing out is first moved into a fresh
+    folder OUT_PARENT/<old_prefix>*/ and removed only once staging is in place. The renames
+    run with Ctrl-C held back (deferred_interrupts), so an interrupt never leaves out
+    missing; a failed rename puts the old out back and raises its OSError."""
+    old: Path | None = None
+    swapped = False
+    try:
+        with deferred_interrupts():
+            if out.exists():
+                old = Path(tempfile.mkdtemp(prefix=old_prefix, dir=out.parent))
+                os.replace(out, old / out.name)
+            try:
+                os.replace(staging, out)
+            except OSError:
+                if old is not None:
+                    os.replace(old / out.name, out)
+                raise
+            swapped = True
+    finally:  # also when a held-back Ctrl-C is raised at the end of the block
+        if swapped and old is not None:
+            shutil.rmtree(old, ignore_errors=True)

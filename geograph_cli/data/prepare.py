@@ -26,7 +26,7 @@ from geograph_cli.data.imageinfo import IMAGE_SUFFIXES, ReadLimits, reason_categ
 from geograph_cli.data.index import INDEX_NAME, write_index
 from geograph_cli.data.records import NO_INSTANCE, DatasetRecords, SkippedItem
 from geograph_cli.errors import DataError, UsageError
-from geograph_cli.files import apply_umask, deferred_interrupts
+from geograph_cli.files import apply_umask, swap_folder_into_place
 
 FORMATS = ("auto", "pasadena", "coco", "folder")
 
@@ -228,28 +228,9 @@ def _drop_unknown_scene_members(records: DatasetRecords) -> None:
 
 
 def _swap_into_place(staging: Path, out: Path) -> None:
-    """Rename staging to out; an existing out is moved aside first and removed after.
-
-    The renames run with Ctrl-C held back (deferred_interrupts), so an interrupt never
-    leaves out missing; recover_interrupted_swap undoes a harder kill between them.
-    """
-    old = None
-    swapped = False
-    try:
-        with deferred_interrupts():
-            if out.exists():
-                old = Path(tempfile.mkdtemp(prefix=f".{out.name}.old-", dir=out.parent))
-                os.replace(out, old / out.name)
-            try:
-                os.replace(staging, out)
-            except OSError:
-                if old is not None:
-                    os.replace(old / out.name, out)
-                raise
-            swapped = True
-    finally:  # also when a held-back Ctrl-C is raised at the end of the block
-        if swapped and old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+    """Rename staging to out (files.swap_folder_into_place); an existing out is moved aside
+    to .OUT.old-*/, which recover_interrupted_swap undoes after a harder kill."""
+    swap_folder_into_place(staging, out, f".{out.name}.old-")
 
 
 def recover_interrupted_swap(out: Path) -> str | None:

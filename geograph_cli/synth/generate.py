@@ -6,7 +6,6 @@ so an interrupted or failed run leaves OUT as it was.
 
 from __future__ import annotations
 
-import os
 import shutil
 import tempfile
 import time
@@ -18,7 +17,7 @@ import cv2
 
 from geograph_cli import __version__
 from geograph_cli.errors import RunError, UsageError
-from geograph_cli.files import apply_umask, deferred_interrupts
+from geograph_cli.files import apply_umask, swap_folder_into_place
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.synth.city import City, build_city
 from geograph_cli.synth.config import PANORAMA, SynthConfig
@@ -83,26 +82,12 @@ def _check_output(out_dir: Path, overwrite: bool) -> None:
 
 
 def _move_into_place(tmp: Path, out_dir: Path) -> None:
-    """Replace out_dir by tmp; the old folder is removed only once the new one is in place."""
-    old: Path | None = None
-    swapped = False
+    """Replace out_dir by tmp; the old folder is removed only once the new one is in place
+    (files.swap_folder_into_place); RunError if a rename fails."""
     try:
-        with deferred_interrupts():  # Ctrl-C between the renames would leave out_dir missing
-            if out_dir.exists():
-                old = Path(tempfile.mkdtemp(prefix=f"{out_dir.name}.old-", dir=out_dir.parent))
-                os.replace(out_dir, old / out_dir.name)
-            try:
-                os.replace(tmp, out_dir)
-            except OSError:
-                if old is not None:  # put the previous city back
-                    os.replace(old / out_dir.name, out_dir)
-                raise
-            swapped = True
+        swap_folder_into_place(tmp, out_dir, f"{out_dir.name}.old-")
     except OSError as exc:
         raise RunError(f"cannot move the generated city into {out_dir}: {exc}") from exc
-    finally:
-        if swapped and old is not None:
-            shutil.rmtree(old, ignore_errors=True)
 
 
 def _box_records(anns: list[ViewAnnotation], frame: LocalFrame) -> list[BoxRecord]:

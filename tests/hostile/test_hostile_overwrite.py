@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 from hostile_fixtures import VocImage, assert_one_line, hidden_leftovers, make_voc, snapshot
 
-from geograph_cli.data import prepare as prepare_module
+from geograph_cli import files as files_module
 from geograph_cli.data.index import INDEX_NAME, PreparedDataset
 
 
@@ -64,7 +64,8 @@ def test_train_checks_inputs_before_removing_out(tmp_path, cli) -> None:
 
 
 class _InterruptingOs:
-    """os for prepare.py only: its first rename (DATA moved aside) is followed by Ctrl-C."""
+    """os for files.py only (prepare's folder swap): its first rename (DATA moved aside) is
+    followed by Ctrl-C."""
 
     def __init__(self) -> None:
         self.calls: list[tuple[str, str]] = []
@@ -91,7 +92,7 @@ def test_ctrl_c_between_the_renames_keeps_data(prepared, tmp_path, cli, monkeypa
 
 def _ctrl_c_between_the_renames(prepared, tmp_path, cli, monkeypatch) -> None:  # noqa: ANN001
     fake = _InterruptingOs()
-    monkeypatch.setattr(prepare_module, "os", fake)
+    monkeypatch.setattr(files_module, "os", fake)
     res = cli("prepare", tmp_path / "src", "--out", prepared, "--overwrite")
     assert res.code == 130  # the interrupt is acted on, once DATA is whole again
     assert len(fake.calls) == 2 and fake.calls[1][1] == str(prepared)
