@@ -41,6 +41,7 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -193,6 +194,10 @@ def _robust(kind: str, n_robust: int):
     return loss
 
 
+# Levenberg damping tried in turn until the reduced camera matrix factors as SPD.
+SCHUR_DAMPING = (0.0, 1e-10, 1e-8, 1e-6, 1e-4, 1e-2)
+
+
 def _factor(s: sp.csc_matrix):
     """Sparse LU of a symmetric positive definite matrix, symmetric ordering, no pivoting.
 
@@ -316,6 +321,25 @@ class _Block:
         s = (hcc - hco @ y).tocsc()
         return {"own": own, "bad": bad, "root": root, "y": y, "s": s, "ainv": ainv}
 
+    def _spd_schur(self, jac: sp.csr_matrix) -> tuple[dict, Any]:
+        """The Schur pieces of J and an unpivoted LDL^T-style LU of S, damped when needed.
+
+        An object whose rays are nearly parallel has an almost singular A_k, and its huge
+        A_k^-1 can leave S numerically indefinite. M only changes variables, so any
+        invertible M gives the same least-squares solution: S of H + damping * diag(H) is
+        used, damping raised from 0 until the factor is positive definite.
+        LinAlgError if even the largest damping fails.
+        """
+        for damping in SCHUR_DAMPING:
+            sch = self.schur(jac, damping=damping)
+            try:
+                lu = _factor(sch["s"])
+            except RuntimeError:  # SuperLU: exactly singular
+                continue
+            if np.array_equal(lu.perm_r, lu.perm_c) and np.all(lu.U.diagonal() > 0):
+                return sch, lu
+        raise np.linalg.LinAlgError("reduced camera matrix is not positive definite")
+
     def change_of_variables(self, x: np.ndarray,
                             weights: np.ndarray | None = None) -> tuple[Callable, Callable]:
         """x - x_ref = M w with M^T J^T W J M = I at x: returns (M, M^T) as functions.
@@ -329,18 +353,12 @@ class _Block:
         jac = self.jacobian(x)
         if weights is not None:
             jac = sp.diags(weights) @ jac
-        sch = self.schur(jac)
         nc = 3 * self.n_cam
-        lu = _factor(sch["s"])
+        sch, lu = self._spd_schur(jac)
         perm = lu.perm_c
-        if not np.array_equal(lu.perm_r, perm):
-            raise np.linalg.LinAlgError("reduced camera matrix was pivoted; not SPD?")
         low = lu.L.tocsc()
         low_t = low.T.tocsr()  # L^T as CSR: spsolve_triangular then solves with L, trans
-        d = lu.U.diagonal()
-        if np.any(d <= 0):
-            raise np.linalg.LinAlgError("reduced camera matrix is not positive definite")
-        inv_sd = 1.0 / np.sqrt(d)
+        inv_sd = 1.0 / np.sqrt(lu.U.diagonal())
         y, root = sch["y"], sch["root"]
         root_t = np.swapaxes(root, 1, 2)
 
@@ -451,7 +469,14 @@ class _Block:
                 continue
             r0 = self.residuals(x)
             wts = np.sqrt(loss((r0 / f_scale) ** 2)[1])
-            m, m_t = self.change_of_variables(x, wts)
+            try:
+                m, m_t = self.change_of_variables(x, wts)
+            except np.linalg.LinAlgError:
+                if not (settings.warm_start and nfev):
+                    raise
+                # The Gauss-Newton passes already converged to ftol; keep their x.
+                cost = 0.5 * f_scale**2 * float(np.sum(loss((r0 / f_scale) ** 2)[0]))
+                break
             # Start at w = 1 (x = x_ref + M (w - 1) = x): trf's first trust radius is
             # |w0| = sqrt(n) whitened units, the right order (w0 = 0 would give 1).
             one = np.ones(self.n_par)
