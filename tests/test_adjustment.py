@@ -10,10 +10,13 @@ offsets with zero mean, so the true scene is the exact minimum of the cost.
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 from scipy.optimize._numdiff import approx_derivative
 
+from geograph_cli.geometry import adjustment
 from geograph_cli.geometry.adjustment import (
     UNC_CAMERA_FIXED,
     UNC_DENSE,
@@ -262,3 +265,42 @@ def test_settings_are_validated():
         RefineSettings(loss="l1")
     with pytest.raises(ValueError):
         RefineSettings(sigma_gps_m=0.0)
+
+
+INDEFINITE_BLOCK = Path(__file__).parent / "data" / "indefinite_block.npz"
+
+
+def test_numerically_indefinite_block_is_damped_not_fatal():
+    # Observations from a real map run (`geograph synth --seed 45`, 64 panoramas, mapped
+    # with the reference model at --edge-thr 0.3): near-parallel rays left the undamped
+    # reduced camera matrix indefinite, the whole map fell back to GPS poses. Now the
+    # preconditioner is damped and the cameras move to where their bearings agree.
+    d = np.load(INDEFINITE_BLOCK)
+    settings = RefineSettings()
+    # The old behaviour (no damping, no Gauss-Newton fallback) fails on it.
+    with pytest.raises(np.linalg.LinAlgError), pytest.MonkeyPatch.context() as mp:
+        mp.setattr(adjustment, "SCHUR_DAMPING", (0.0,))
+        refine_cameras(d["gps"], d["cam"], d["obj"], d["bearing"], d["sigma"], d["objects"],
+                       d["range"], RefineSettings(warm_start=False))
+    res = refine_cameras(d["gps"], d["cam"], d["obj"], d["bearing"], d["sigma"], d["objects"],
+                         d["range"], settings)
+    moved = np.hypot(*res.camera_shift_m.T)
+    assert moved.max() > 0.5 and np.isfinite(res.object_positions).all()
+    assert res.cost_final < res.cost_first
+
+
+def test_damped_preconditioner_gives_the_same_solution(scene, monkeypatch):
+    # M only changes variables: a damped reduced camera matrix must not move the optimum.
+    plain = solve(scene, sigma=1.0)
+    monkeypatch.setattr(adjustment, "SCHUR_DAMPING", (1e-4,))
+    damped = solve(scene, sigma=1.0)
+    assert np.abs(damped.camera_shift_m - plain.camera_shift_m).max() < 1e-3
+    assert np.abs(damped.object_positions - plain.object_positions).max() < 1e-3
+
+
+def test_no_preconditioner_keeps_the_gauss_newton_solution(scene, monkeypatch):
+    # Where no damping makes S factor, the converged Gauss-Newton passes stand.
+    monkeypatch.setattr(adjustment, "SCHUR_DAMPING", ())
+    res = solve(scene)
+    assert np.abs(res.camera_shift_m - scene["offsets"]).max() < 0.1
+    assert np.abs(res.heading_shift_deg - scene["heading"]).max() < 0.1
