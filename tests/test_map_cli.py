@@ -218,6 +218,7 @@ def test_existing_out_without_overwrite_exits_2_before_work(cli, city, tmp_path)
         (["--views", "0"], "--views"),
         (["--limit", "0"], "--limit"),
         (["--merge-radius", "-1"], "--merge-radius"),
+        (["--association-rounds", "0"], "--association-rounds"),
         (["--cluster", "kmeans"], "--cluster"),
         (["--device", "tpu"], "--device"),
         (["--out", "map.shp"], ".shp"),

@@ -99,6 +99,44 @@ class GeometryEdgeScorer:
         return out
 
 
+class CachedEdgeScorer:
+    """An edge scorer that scores each scene (window) once and answers repeats from memory.
+
+    Later association rounds ask the GNN about the same windows again (only the geometry
+    changes), so its answers are kept: per scene, the pairs in different images whose
+    probability is at least `floor`, as float32 (a pair under the floor comes back as 0;
+    window records drop pairs under their own floor anyway). Memory: about 12 bytes per
+    kept pair.
+    """
+
+    def __init__(self, scorer: EdgeScorer, det_image: np.ndarray, floor: float = 1e-3
+                 ) -> None:
+        self.scorer = scorer
+        self.image = np.asarray(det_image)
+        self.floor = floor
+        self.kept: dict[bytes, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+        self.calls = 0  # scenes passed to the wrapped scorer
+
+    def __call__(self, scenes: list[np.ndarray]) -> list[np.ndarray]:
+        keys = [np.asarray(d, np.int64).tobytes() for d in scenes]
+        todo = [k for k in dict.fromkeys(keys) if k not in self.kept]
+        if todo:
+            fresh = [np.frombuffer(k, np.int64) for k in todo]
+            self.calls += len(fresh)
+            for key, dets, probs in zip(todo, fresh, self.scorer(fresh), strict=True):
+                img = self.image[dets]
+                a, b = np.nonzero((probs >= self.floor) & (img[:, None] != img[None, :]))
+                self.kept[key] = (a.astype(np.int32), b.astype(np.int32),
+                                  probs[a, b].astype(np.float32))
+        out = []
+        for key, dets in zip(keys, scenes, strict=True):
+            a, b, p = self.kept[key]
+            probs = np.zeros((len(dets), len(dets)))
+            probs[a, b] = p
+            out.append(probs)
+        return out
+
+
 EDGE_SOURCES = ("gnn", "geometry", "mean", "max")
 
 
@@ -202,16 +240,19 @@ def window_options(options: MapOptions) -> WindowOptions:
 
 
 def run_window_association(scorer: EdgeScorer, cameras: CameraSet, table: DetectionTable,
-                           det_pos: np.ndarray, store: PartialStore, options: MapOptions,
+                           det_pos: np.ndarray, store: PartialStore | None,
+                           options: MapOptions,
                            on_capped: Callable[[int], None] | None = None
                            ) -> list[np.ndarray]:
     """Stage B over the whole map: window edge scores, one clustering per tile; each
-    finished tile is stored, so a resumed run skips it. Returns the map objects'
-    detection indices."""
+    finished tile is stored, so a resumed run skips it (store None: nothing stored, as
+    for the rounds before the last). Returns the map objects' detection indices."""
     window = window_options(options)
-    done = store.load_scene_groups()
+    done = store.load_scene_groups() if store is not None else {}
 
     def save(tile: int, objects: list[np.ndarray]) -> None:
+        if store is None:
+            return
         store.save_scenes(np.array([tile], np.int64), [objects],
                           [np.array([float(table.score[g].mean()) for g in objects])])
 

@@ -125,6 +125,9 @@ def check_distributed_options(options: MapOptions) -> None:
     if options.viz is not None:
         raise UsageError("--viz: scene pictures are not drawn under torchrun (rank 0 would "
                          "read every image); run without torchrun to draw them")
+    if options.association_rounds not in (None, 1):
+        raise UsageError("--association-rounds: under torchrun association runs one round "
+                         "(later rounds would need the refined cameras on every rank)")
 
 
 # --- what a rank reports -------------------------------------------------------------------

@@ -1,7 +1,8 @@
 """The settings of a map run, and its counts: one MapOptions holds every setting.
 
 Thresholds are probabilities in (0, 1); ``merge_radius_m`` and ``radius_m`` are metres.
-``edge_thr`` and ``cluster`` left None take the model's own; ``fingerprint`` lists only
+``edge_thr`` left None is WINDOW_EDGE_THRESHOLD for window association and the model's own
+for scenes; ``cluster`` left None is the model's; ``fingerprint`` lists only
 the settings that change the map, which a resumed run must share with the interrupted one.
 """
 
@@ -18,13 +19,22 @@ from geograph_cli.model.geograph import GeoGraphConfig
 STAGES = ("read", "detect", "associate", "refine", "merge", "write")
 ASSOCIATIONS = ("windows", "scenes")
 OBJECT_SCORES = ("evidence", "detections")
+# The edge threshold of window association. Window scores are means over windows of the
+# GNN's and geometry's probabilities (edges 'mean'), not the GNN's scene probabilities the
+# model's own threshold is for; 0.25 was best of 0.15-0.5 at 2 and 4 m on four fresh
+# synthetic cities (README, Results, "Association rounds").
+WINDOW_EDGE_THRESHOLD = 0.25
+# Association rounds of a one-process windows map (the second scores geometry on the
+# cameras refined after the first); a torchrun map runs one.
+DEFAULT_ASSOCIATION_ROUNDS = 2
 
 
 # The settings that change the map; a resumed run must share them with the interrupted one.
 RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
                    "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
-                   "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap")
+                   "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
+                   "association_rounds")
 
 
 @dataclass(frozen=True)
@@ -39,12 +49,16 @@ class MapOptions:
     model.backends; auto: the fastest installed), threads (CPU threads for it; None: every
     core), precision ('fp32' | 'bf16', the detector's arithmetic).
     Stages: batch_size images per detector batch, workers decoding processes, score_thr
-    and nms_iou for the detector, edge_thr and cluster for association (None: the model's),
+    and nms_iou for the detector, edge_thr and cluster for association (None: the model's;
+    edge_thr None with windows: WINDOW_EDGE_THRESHOLD),
     merge_radius_m for the merge, classes (None: all the model's), chunk_images / scene_batch
     (how often partial results are stored). Association: 'windows' (default: every camera
     with the cameras within window_radius_m, edge scores aggregated over windows by
     edge_aggregate 'mean' | 'max', one global clustering, tile by tile when tile_size_m > 0
-    with tile_margin_m of overlap, None: 2 * window radius + 40 m) or 'scenes' (each scene
+    with tile_margin_m of overlap, None: 2 * window radius + 40 m; association_rounds
+    rounds, each after the first scoring geometry on the cameras the previous round's
+    refinement moved, the GNN's scores reused; None: DEFAULT_ASSOCIATION_ROUNDS in one
+    process, 1 under torchrun) or 'scenes' (each scene
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
     min_views images are dropped. object_score: 'evidence' (detection scores x views seen
@@ -83,6 +97,7 @@ class MapOptions:
     refine: bool = True
     edges: str = "mean"
     nested_overlap: float = 0.6
+    association_rounds: int | None = None
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None
@@ -104,11 +119,23 @@ class MapOptions:
 
     def for_model(self, config: GeoGraphConfig | None = None) -> MapOptions:
         """These options with edge_thr and cluster that were left None set to the model's
-        (GeoGraphConfig's defaults when there is no model)."""
+        (GeoGraphConfig's defaults when there is no model; edge_thr for windows:
+        WINDOW_EDGE_THRESHOLD)."""
         config = config or GeoGraphConfig()
+        default_thr = (WINDOW_EDGE_THRESHOLD if self.association == "windows"
+                       else config.edge_threshold)
         return replace(
-            self, edge_thr=config.edge_threshold if self.edge_thr is None else self.edge_thr,
+            self, edge_thr=default_thr if self.edge_thr is None else self.edge_thr,
             cluster=config.cluster if self.cluster is None else self.cluster)
+
+    def rounds(self) -> int:
+        """How many association rounds a one-process map runs: 1 for scenes, without
+        refinement (which the later rounds need) and with edges 'gnn' (no geometry to
+        rescore)."""
+        if self.association != "windows" or not self.refine or self.edges == "gnn":
+            return 1
+        return (DEFAULT_ASSOCIATION_ROUNDS if self.association_rounds is None
+                else self.association_rounds)
 
     def fingerprint(self) -> dict[str, Any]:
         """The options that change the result (not speed, input or output settings)."""

@@ -28,6 +28,7 @@ import numpy as np
 from geograph_cli.errors import UsageError
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.mapping.associate import (
+    CachedEdgeScorer,
     EdgeScorer,
     GeometryEdgeScorer,
     camera_hfov_deg,
@@ -38,7 +39,7 @@ from geograph_cli.mapping.associate import (
 )
 from geograph_cli.mapping.detect import DetectionTable, MapImages, nested_duplicates
 from geograph_cli.mapping.evidence import drop_objects, score_by_evidence
-from geograph_cli.mapping.global_association import labels_from_objects
+from geograph_cli.mapping.global_association import CameraSet, labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
@@ -126,19 +127,16 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     def capped(count: int) -> None:  # windows / scenes over options.max_nodes
         stats.capped += count
 
-    scorer = combined_scorer(scorer_for(table, frame),
-                             GeometryEdgeScorer(places.pos, places.cam, table.image),
-                             options.edges)
+    gnn = scorer_for(table, frame)
     if options.association == "windows":
         cameras = map_cameras(images, frame)
         cameras.usable = ok
-        groups = run_window_association(scorer, cameras, table, places.pos, store, options,
-                                        capped)
+        labels, fused = associate_in_rounds(gnn, cameras, table, places, images, store,
+                                            options, capped)
         t1 = time.perf_counter()
-        labels = labels_from_objects(groups, len(table))
-        fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
-                             table.label, table.image)
     else:
+        scorer = combined_scorer(gnn, GeometryEdgeScorer(places.pos, places.cam, table.image),
+                                 options.edges)
         groups, group_score = run_association_stage(scorer, scenes_ok, table, store, options,
                                                     capped)
         t1 = time.perf_counter()
@@ -154,6 +152,41 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
               "highest-scoring boxes) were kept")
     return complete_map(labels, fused, table, places, images, ok, frame, classes, options,
                         stats, issue, t1, progress)
+
+
+def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTable,
+                        places: DetectionPlaces, images: MapImages, store: PartialStore,
+                        options: MapOptions, on_capped: Callable[[int], None] | None = None
+                        ) -> tuple[np.ndarray, FusedObjects]:
+    """Window association in options.rounds() rounds: labels (N,) and fused objects.
+
+    Round 1 scores geometry on the GPS poses. Each later round refines the cameras with the
+    previous round's objects and scores geometry on the refined per-view places, where two
+    views of one tree agree far better than under GPS noise; the GNN's window scores are
+    computed once (CachedEdgeScorer). Only the last round is stored (resume) and counts
+    capped windows; objects are always fused from the GPS places, since refinement
+    proper comes after association.
+    """
+    rounds = options.rounds()
+    if rounds > 1 and options.edges != "geometry":
+        gnn = CachedEdgeScorer(gnn, table.image)
+    seen = places
+    for r in range(rounds):
+        last = r == rounds - 1
+        scorer = combined_scorer(gnn, GeometryEdgeScorer(seen.pos, seen.cam, table.image),
+                                 options.edges)
+        groups = run_window_association(scorer, cameras, table, seen.pos,
+                                        store if last else None, options,
+                                        on_capped if last else None)
+        labels = labels_from_objects(groups, len(table))
+        fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
+                             table.label, table.image)
+        if not last and len(fused.east):
+            # A failed solve keeps the GPS places (refine_stage's own fallback), silently:
+            # the final refinement reports it if it fails again.
+            seen = refine_stage(labels, fused, table, places, images, options, MapStats(),
+                                lambda message: None)[2]
+    return labels, fused
 
 
 def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,

@@ -115,7 +115,8 @@ def map_command(
     workers: int = typer.Option(1, "--workers", help="Image-decoding worker processes."),
     score_thr: float = typer.Option(0.3, "--score-thr", help="Detection score threshold."),
     edge_thr: float = typer.Option(None, "--edge-thr",
-                                   help="Same-object edge threshold (default: the model's)."),
+                                   help="Same-object edge threshold (default: 0.25 with "
+                                        "windows, the model's with scenes)."),
     radius: float = typer.Option(None, "--radius",
                                  help="Scene radius in metres (default 30; for DATA: regroup)."),
     views: int = typer.Option(None, "--views",
@@ -140,6 +141,10 @@ def map_command(
     edge_aggregate: EdgeAggregate = typer.Option(
         "mean", "--edge-aggregate",
         help="How a pair's scores from several windows combine."),
+    association_rounds: int = typer.Option(
+        None, "--association-rounds",
+        help="Windows: associate again on the cameras refined after each round (default 2; "
+             "1 under torchrun, the only value built there)."),
     tile_size: float = typer.Option(
         0.0, "--tile-size", help="Associate tile by tile, squares of this side in metres "
                                  "(0: the map in one piece)."),
@@ -186,6 +191,8 @@ def map_command(
     _validate_association(window_radius, tile_size, tile_margin, min_views, max_nodes)
     if not 0.0 < nested_overlap <= 1.0:
         raise UsageError(f"--nested-overlap must lie in (0, 1] (got {nested_overlap})")
+    if association_rounds is not None:
+        positive("--association-rounds", association_rounds)
     positive("--gps-sigma", gps_sigma)
     positive("--heading-sigma", heading_sigma)
     existing_path("SRC", src)
@@ -217,7 +224,8 @@ def map_command(
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
-        gps_sigma_m=gps_sigma, heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
+        association_rounds=association_rounds, gps_sigma_m=gps_sigma,
+        heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
         command_line=command_line())
     warnings = _Warnings()
     stages = Stages()
