@@ -36,47 +36,67 @@ from geograph_cli.mapping.store import PartialStore
 from geograph_cli.model.loading import load_model
 
 
+def detect_once(model: Path, data: Path, split: str | None, cache: Path | None,
+                score_thr: float = 0.3) -> tuple:
+    """(loaded model, map input, MapImages, detection chunks) of a split (None: all
+    images); the chunks come from cache when it exists, else are made and saved there."""
+    loaded = load_model(model, torch.device("cpu"))
+    inputs = read_map_input(data, split, None, None, None)
+    images = MapImages.from_records(inputs.records, inputs.paths,
+                                    loaded.config.detector.image_size)
+    if cache is not None and cache.exists():
+        chunks = pickle.loads(cache.read_bytes())
+    else:
+        detector = BatchDetector(loaded.model, score_thr, 0.5, None)
+        chunks = list(detect_images(detector, images, list(range(len(images))), 4, 0, 10**9))
+        if cache is not None:
+            cache.write_bytes(pickle.dumps(chunks))
+    return loaded, inputs, images, chunks
+
+
+def map_variant(loaded, inputs, images, chunks, fields: dict):  # noqa: ANN001, ANN201
+    """The objects layer (GeoDataFrame) of the map made from cached detections with
+    MapOptions(**fields)."""
+    net, cfg = loaded.model, loaded.config
+    with tempfile.TemporaryDirectory() as tmp:
+        store = PartialStore(Path(tmp) / "partial")
+        store.open({"sweep": 1}, False)
+        result = run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
+                         lambda table, frame: ModelEdgeScorer(net, images, table, frame),
+                         lambda table, frame: localise_detections(net, images, table, frame),
+                         store, MapOptions(**fields).for_model(cfg), cfg.detector.fpn_channels)
+    return map_layers(result)["objects"]
+
+
+def score_objects(objects, truth, model: Path):  # noqa: ANN001, ANN201
+    """``geograph eval --haversine``'s MapMetrics of an objects layer against the truth."""
+    pred = PredictedObjects(objects.geometry.y.to_numpy(), objects.geometry.x.to_numpy(),
+                            objects["score"].to_numpy(), model)
+    return evaluate_map(pred, truth).metrics
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, required=True)
     ap.add_argument("--model", type=Path, required=True)
-    ap.add_argument("--split", default="val")
+    ap.add_argument("--split", default="val", help="a split, or 'all'")
     ap.add_argument("--variants", required=True, help="JSON: name -> MapOptions fields")
     ap.add_argument("--cache", type=Path, help="detections pickle (made if missing)")
     ap.add_argument("--score-thr", type=float, default=0.3)
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
-    loaded = load_model(args.model, torch.device("cpu"))
-    net, cfg = loaded.model, loaded.config
-    inputs = read_map_input(args.data, args.split, None, None, None)
-    images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
-    if args.cache is not None and args.cache.exists():
-        chunks = pickle.loads(args.cache.read_bytes())
-    else:
-        detector = BatchDetector(net, args.score_thr, 0.5, None)
-        chunks = list(detect_images(detector, images, list(range(len(images))), 4, 0, 10**9))
-        if args.cache is not None:
-            args.cache.write_bytes(pickle.dumps(chunks))
-    truth = truth_objects(PreparedDataset.open(args.data), args.split)
+    split = None if args.split == "all" else args.split
+    loaded, inputs, images, chunks = detect_once(args.model, args.data, split, args.cache,
+                                                 args.score_thr)
+    truth = truth_objects(PreparedDataset.open(args.data), split)
     print("| variant | objects | per true | duplicates | P/R/F1 @2 m | @4 m | @8 m | AP@4 m "
           "| MAE / median m |")
     print("|---|---|---|---|---|---|---|---|---|")
     for name, fields in json.loads(args.variants).items():
         t0 = time.perf_counter()
-        with tempfile.TemporaryDirectory() as tmp:
-            store = PartialStore(Path(tmp) / "partial")
-            store.open({"sweep": name}, False)
-            result = run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
-                             lambda table, frame: ModelEdgeScorer(net, images, table, frame),
-                             lambda table, frame: localise_detections(net, images, table,
-                                                                      frame),
-                             store, MapOptions(**fields).for_model(cfg),
-                             cfg.detector.fpn_channels)
-        objects = map_layers(result)["objects"]
-        pred = PredictedObjects(objects.geometry.y.to_numpy(), objects.geometry.x.to_numpy(),
-                                objects["score"].to_numpy(), args.model)
-        m = evaluate_map(pred, truth).metrics
+        m = score_objects(map_variant(loaded, inputs, images, chunks, fields), truth,
+                          args.model)
         by = {t.max_dist_m: t for t in m.thresholds}
         prf = " | ".join(f"{by[d].precision:.2f}/{by[d].recall:.2f}/{by[d].f1:.2f}"
                          for d in (2.0, 4.0, 8.0))

@@ -1,0 +1,99 @@
+"""Map accuracy on fresh synthetic cities: the same model, several option sets, a row each.
+
+The product is judged on cities it has never seen, so defaults are compared here on a
+set of cities made by ``geograph synth`` with other seeds and settings than the training
+city (the reference model learnt on seed 13's). Each city is made and prepared once under
+--work (with the CLI, as a user would), detected once (cached), then mapped per variant
+from the same detections (map_sweep.py) and scored like ``geograph eval --haversine`` over
+all its images. Not a test; run:
+
+    python benchmarks/fresh_cities.py --work /tmp/fresh \\
+        --variants '{"today": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
+
+A variant is a JSON object of MapOptions fields.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+from map_sweep import detect_once, map_variant, score_objects
+
+from geograph_cli.data.index import PreparedDataset
+from geograph_cli.evaluation.map import truth_objects
+from geograph_cli.model.reference import REFERENCE_MODEL
+
+# name -> `geograph synth` arguments. The first four tuned the defaults of this session;
+# the last two were held out (made after the defaults were chosen).
+CITIES = {
+    "s7": ["--cameras", "48", "--width", "1024", "--height", "512", "--seed", "7",
+           "--max-range", "40"],
+    "s21": ["--cameras", "48", "--width", "1024", "--height", "512", "--seed", "21",
+            "--max-range", "40"],
+    "s33 (gps 3, density 0.7)": ["--cameras", "48", "--width", "1024", "--height", "512",
+                                 "--seed", "33", "--density", "0.7", "--gps-noise", "3",
+                                 "--heading-noise", "3", "--max-range", "40"],
+    "s45 (1664x832)": ["--cameras", "64", "--seed", "45"],
+    "s51 (density 1.3, held out)": ["--cameras", "48", "--width", "1024", "--height", "512",
+                                    "--seed", "51", "--density", "1.3"],
+    "s63 (gps 5, heading 5, held out)": ["--cameras", "64", "--seed", "63", "--gps-noise",
+                                         "5", "--heading-noise", "5"],
+}
+
+
+def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
+    """The city made and prepared under work (reused when already there)."""
+    slug = name.split()[0]
+    data = work / f"{slug}_prepared"
+    if not data.exists():
+        raw = work / slug
+        cli = [sys.executable, "-m", "geograph_cli"]
+        subprocess.run([*cli, "synth", str(raw), *synth_args, "-q"], check=True)
+        subprocess.run([*cli, "prepare", str(raw), "--out", str(data), "-q"], check=True,
+                       stdout=subprocess.DEVNULL)
+    return data
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--work", type=Path, required=True, help="folder for cities and caches")
+    ap.add_argument("--model", type=Path, default=REFERENCE_MODEL)
+    ap.add_argument("--variants", required=True, help="JSON: name -> MapOptions fields")
+    ap.add_argument("--threads", type=int, default=2)
+    args = ap.parse_args()
+    torch.set_num_threads(args.threads)
+    args.work.mkdir(parents=True, exist_ok=True)
+    variants = json.loads(args.variants)
+    cities = []
+    for name, synth_args in CITIES.items():
+        data = prepared_city(args.work, name, synth_args)
+        cache = args.work / f"{name.split()[0]}_detections.pkl"
+        cities.append((name, detect_once(args.model, data, None, cache),
+                       truth_objects(PreparedDataset.open(data), None)))
+    print("| variant | city | objects per true | P/R/F1 @2 m | P/R/F1 @4 m | AP@4 m | MAE m |")
+    print("|---|---|---|---|---|---|---|")
+    for vname, fields in variants.items():
+        rows = []
+        for name, detected, truth in cities:
+            m = score_objects(map_variant(*detected, fields), truth, args.model)
+            by = {t.max_dist_m: t for t in m.thresholds}
+            row = [m.objects_per_true, by[2.0].f1, by[4.0].f1, by[4.0].average_precision,
+                   m.error.mean_m]
+            rows.append(row)
+            print(f"| {vname} | {name} | {m.objects_per_true:.2f} | "
+                  f"{by[2.0].precision:.2f}/{by[2.0].recall:.2f}/{by[2.0].f1:.2f} | "
+                  f"{by[4.0].precision:.2f}/{by[4.0].recall:.2f}/{by[4.0].f1:.2f} | "
+                  f"{by[4.0].average_precision:.2f} | {m.error.mean_m:.2f} |", flush=True)
+        mean = np.mean(rows, axis=0)
+        print(f"| **{vname}** | mean of {len(rows)} | {mean[0]:.2f} | F1 {mean[1]:.3f} | "
+              f"F1 {mean[2]:.3f} | {mean[3]:.2f} | {mean[4]:.2f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
