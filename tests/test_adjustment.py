@@ -287,6 +287,7 @@ def test_numerically_indefinite_block_is_damped_not_fatal():
     moved = np.hypot(*res.camera_shift_m.T)
     assert moved.max() > 0.5 and np.isfinite(res.object_positions).all()
     assert res.cost_final < res.cost_first
+    assert not np.isnan(res.uncertainty_m).any() and (res.uncertainty_m > 0).all()
 
 
 def test_damped_preconditioner_gives_the_same_solution(scene, monkeypatch):

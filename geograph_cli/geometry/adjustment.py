@@ -529,6 +529,9 @@ class _Block:
             method = UNC_SAMPLED
         var = own + term.reshape(-1, 2)
         var[sch["bad"]] = np.inf
+        # A numerically indefinite S (see _spd_schur) can give a negative variance: such an
+        # object's position is not determined to any useful precision.
+        var[~(var >= 0.0)] = np.inf
         return var, method
 
 
