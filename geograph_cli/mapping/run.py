@@ -45,6 +45,13 @@ from geograph_cli.mapping.options import MapOptions, MapStats
 from geograph_cli.mapping.refine import RefineError, RefineOptions, refine_map
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
+from geograph_cli.mapping.tiled_refine import (
+    TileRefinement,
+    assemble_tiles,
+    map_tiles,
+    refine_tiles,
+)
+from geograph_cli.mapping.tiles import Tile
 
 Issue = Callable[[str], None]
 
@@ -159,17 +166,21 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
 def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                  places: DetectionPlaces, images: MapImages, ok: np.ndarray,
                  frame: LocalFrame, classes: list[str], options: MapOptions, stats: MapStats,
-                 issue: Issue, t1: float, progress: MapProgress | None = None) -> MapResult:
+                 issue: Issue, t1: float, progress: MapProgress | None = None,
+                 tile_results: list[TileRefinement] | None = None) -> MapResult:
     """After association and fusion: refinement (if asked), evidence scores and
-    --min-views; t1 is when association ended (fusion counts as merge time)."""
+    --min-views; t1 is when association ended (fusion counts as merge time).
+    tile_results: the tiles' refinements made elsewhere (torchrun ranks), to assemble."""
     progress = progress or MapProgress()
     shifts = None
     if options.refine and len(fused.east):
         t2 = time.perf_counter()
         stats.add_time("merge", t2 - t1)
         progress.begin("refine")
+        tiled = map_tiles(images, ok, frame, options) if options.tile_size_m else None
         labels, fused, places, shifts = refine_stage(labels, fused, table, places, images,
-                                                     options, stats, issue)
+                                                     options, stats, issue, tiled,
+                                                     tile_results)
         t1 = time.perf_counter()
         stats.add_time("refine", t1 - t2)
         progress.end("refine", f"cameras moved {stats.camera_shift_m:.2f} m on average, "
@@ -189,21 +200,36 @@ def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
 
 def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                  places: DetectionPlaces, images: MapImages, options: MapOptions,
-                 stats: MapStats, issue: Issue
+                 stats: MapStats, issue: Issue,
+                 tiled: tuple[list[Tile], np.ndarray, float] | None = None,
+                 tile_results: list[TileRefinement] | None = None
                  ) -> tuple[np.ndarray, FusedObjects, DetectionPlaces,
                             tuple[np.ndarray, np.ndarray]]:
     """Cameras and objects refined together (mapping.refine); detections beyond the gate
-    leave their objects. Returns labels, objects, the detections' refined places and the
-    per-image (camera shift (M, 2) m, heading shift (M,) deg)."""
+    leave their objects. tiled: (tiles, camera GPS (M, 2) m, margin m) to refine tile by
+    tile (mapping.tiled_refine; one tile or None: the whole map at once), tile_results:
+    the tiles already refined (torchrun ranks). Returns labels, objects, the detections'
+    refined places and the per-image (camera shift (M, 2) m, heading shift (M,) deg)."""
     pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)
-    try:
-        refined = refine_map(labels, pos, table, places, images,
-                             RefineOptions(sigma_gps_m=options.gps_sigma_m,
-                                           sigma_heading_deg=options.heading_sigma_deg))
-    except RefineError as exc:
-        issue(f"refine: {exc}: the map keeps the GPS poses")
-        n = len(images)
-        return labels, fused, places, (np.zeros((n, 2)), np.zeros(n))
+    settings = RefineOptions(sigma_gps_m=options.gps_sigma_m,
+                             sigma_heading_deg=options.heading_sigma_deg)
+    if tiled is not None and (len(tiled[0]) > 1 or tile_results is not None):
+        tiles, cam_pos, margin = tiled
+        if tile_results is None:
+            tile_results = refine_tiles(tiles, margin, labels, pos, table, places, images,
+                                        cam_pos, settings)
+        for r in tile_results:
+            if r.failure is not None:
+                issue(f"refine: tile {tiles[r.tile].col},{tiles[r.tile].row}: {r.failure}: "
+                      "its cameras keep their GPS poses")
+        refined = assemble_tiles(tile_results, pos, places, len(images), options.gps_sigma_m)
+    else:
+        try:
+            refined = refine_map(labels, pos, table, places, images, settings)
+        except RefineError as exc:
+            issue(f"refine: {exc}: the map keeps the GPS poses")
+            n = len(images)
+            return labels, fused, places, (np.zeros((n, 2)), np.zeros(n))
     stats.refine_outliers = int(refined.outlier.sum())
     stats.refine_moved_beyond_4sigma = refined.moved_beyond_4sigma
     if refined.moved_beyond_4sigma:
