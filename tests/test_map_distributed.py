@@ -1,4 +1,5 @@
-"""geograph map under torchrun: tiles over ranks, one merge on rank 0, per-rank resume.
+"""geograph map under torchrun: tiles over ranks, refinement per tile on the ranks, one
+merge on rank 0, per-rank resume.
 
 The torchrun tests launch 2 CPU processes (gloo) on a 16-panorama street at 256x128 with
 a random tiny model, and compare with the one-process map made with the same tiles.
@@ -150,7 +151,7 @@ def _rank_rows(stdout: str) -> dict[int, list[str]]:
     rows = {}
     for line in stdout.splitlines():
         cells = [c.strip() for c in re.split(r"[│|]", line) if c.strip()]
-        if len(cells) == 11 and cells[0].isdigit():
+        if len(cells) == 13 and cells[0].isdigit():
             rows[int(cells[0])] = cells
     return rows
 
@@ -204,7 +205,9 @@ def test_two_processes_map_the_same_objects_as_one(street, one_process, tmp_path
         assert int(cells[2]) == len(plan.images_of(rank)) < 16
         assert int(cells[3]) == int((plan.owner_rank == rank).sum())
         assert int(cells[4]) == int(cells[2])  # a fresh run detects all it reads
-    assert "time: exchange" in proc.stdout
+        # Each rank got the labels of its tiles back and refined them (refine s shown).
+        assert float(cells[8]) > 0 and re.fullmatch(r"\d+\.\d", cells[12])
+    assert "time: exchange" in proc.stdout and "time: refine" in proc.stdout
 
 
 def test_a_killed_rank_is_completed_by_resume(street, one_process, tmp_path) -> None:

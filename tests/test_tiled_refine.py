@@ -207,3 +207,63 @@ def test_a_failing_tile_keeps_gps_poses_and_the_others_still_refine(city, monkey
     assert not np.isfinite(refined.uncertainty_m[results[0].objects]).any()
     assert all(r.failure is None for r in results[1:])
     assert refined.camera_shift_m[results[1].cameras].any()
+
+
+# --- the map's refine stage -----------------------------------------------------------------
+@pytest.fixture(scope="module")
+def noisy_street(tmp_path_factory: pytest.TempPathFactory):  # noqa: ANN201
+    from map_fixtures import synth_data
+
+    return synth_data(tmp_path_factory.mktemp("tnoisy"), cameras=16, width=512, height=256,
+                      seed=5, gps_noise=2.0, heading_noise=2.0)
+
+
+def _unrefined(run, tmp_path, **options):  # noqa: ANN001, ANN003, ANN202
+    """The map without refinement (every object kept) and the refinement inputs."""
+    plain = run.run(tmp_path / "plain", refine=False, min_views=1, **options)
+    pos = np.stack([plain.fused.east, plain.fused.north], axis=1)
+    return plain, pos, RefineOptions(sigma_gps_m=2.0, sigma_heading_deg=2.0)
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_without_tiles_the_map_is_refined_in_one_piece_exactly_as_before(noisy_street,
+                                                                          tmp_path) -> None:
+    from map_fixtures import TruthRun
+
+    run = TruthRun(noisy_street, views=4)
+    plain, pos, settings = _unrefined(run, tmp_path)
+    whole = refine_map(plain.labels, pos, plain.table, plain.places, plain.images, settings)
+    refined = run.run(tmp_path / "refined", min_views=1)  # tile_size_m 0: one piece
+    assert whole.solution is not None
+    assert np.array_equal(refined.camera_shift_m, whole.camera_shift_m)  # bit-identical
+    assert np.array_equal(refined.heading_shift_deg, whole.heading_shift_deg)
+    assert np.array_equal(refined.places.pos, whole.det_pos)
+    kept = np.where(whole.outlier, -1, plain.labels)
+    alive = np.bincount(kept[kept >= 0], minlength=len(pos)) > 0  # outliers may empty one
+    assert np.array_equal(refined.fused.east, whole.obj_pos[alive, 0])
+    assert np.array_equal(refined.fused.north, whole.obj_pos[alive, 1])
+
+
+@pytest.mark.usefixtures("one_torch_thread")
+def test_with_tiles_the_map_is_refined_tile_by_tile(noisy_street, tmp_path) -> None:
+    from map_fixtures import TruthRun
+
+    from geograph_cli.mapping.tiled_refine import map_tiles
+
+    run = TruthRun(noisy_street, views=4)
+    tiling = {"tile_size_m": 40.0, "tile_margin_m": 40.0}
+    plain, pos, settings = _unrefined(run, tmp_path, **tiling)
+    refined = run.run(tmp_path / "refined", min_views=1, **tiling)
+    from geograph_cli.mapping.options import MapOptions
+
+    tiles, cam_pos, margin = map_tiles(plain.images, plain.ok_image, plain.frame,
+                                       MapOptions(**tiling))
+    assert len(tiles) > 2
+    results = refine_tiles(tiles, margin, plain.labels, pos, plain.table, plain.places,
+                           plain.images, cam_pos, settings)
+    tiled = assemble_tiles(results, pos, plain.places, len(plain.images), 2.0)
+    assert np.array_equal(refined.camera_shift_m, tiled.camera_shift_m)
+    assert np.array_equal(refined.places.pos, tiled.det_pos)
+    assert refined.stats.camera_shift_m > 0.3  # the noisy cameras moved
+    whole = refine_map(plain.labels, pos, plain.table, plain.places, plain.images, settings)
+    assert not np.array_equal(tiled.camera_shift_m, whole.camera_shift_m)

@@ -159,11 +159,13 @@ def rank_summary_table(ranks: list[Any]) -> Table:
     """Under torchrun: what each rank did (mapping.distributed.RankReport each)."""
     table = Table(title="geograph map: ranks")
     for name in ("rank", "tiles", "images read", "in own cores", "detected now", "detections",
-                 "objects sent", "sent KiB", "read s", "detect s", "associate s"):
+                 "objects sent", "sent KiB", "labels KiB", "read s", "detect s",
+                 "associate s", "refine s"):
         table.add_column(name, justify="right")
     for r in ranks:
         table.add_row(str(r.rank), str(r.tiles), str(r.images), str(r.owned_images),
                       str(r.detected), str(r.detections), str(r.objects),
-                      f"{r.sent_bytes / 1024:.1f}",
-                      *(f"{r.seconds.get(k, 0.0):.1f}" for k in ("read", "detect", "associate")))
+                      f"{r.sent_bytes / 1024:.1f}", f"{r.label_bytes / 1024:.1f}",
+                      *(f"{r.seconds.get(k, 0.0):.1f}"
+                        for k in ("read", "detect", "associate", "refine")))
     return table

@@ -132,7 +132,8 @@ def check_distributed_options(options: MapOptions) -> None:
 class RankReport:
     """One rank's share: tiles, images read (cores + margins), images in its own cores,
     images detected by this run (the rest came from its store), detections, objects it
-    sent, bytes it sent to rank 0, and seconds per stage."""
+    sent, bytes it sent to rank 0 (objects, then refined tiles), bytes of labels and
+    object positions it got back for refinement, and seconds per stage."""
 
     rank: int
     tiles: int = 0
@@ -142,6 +143,7 @@ class RankReport:
     detections: int = 0
     objects: int = 0
     sent_bytes: int = 0
+    label_bytes: int = 0
     seconds: dict[str, float] = field(default_factory=dict)
 
 
@@ -245,6 +247,26 @@ class _Ranks:
             r, reason = box[0]
             raise RunError(f"rank {r} failed: {reason}; no map was written (what the ranks "
                            f"finished is kept in {self.partial} for --resume)")
+
+    def scatter(self, step: str, values: list[Any] | None, failure: tuple[int, str] | None,
+                error: BaseException | None) -> Any:
+        """Rank 0's values[r] to each rank r (scatter_object_list), or rank 0's verdict
+        that a rank failed (the failing rank and its reason), which raises everywhere."""
+        box: list[Any] = [None]
+        sent = None
+        if self.rank == 0:
+            sent = [(failure, None if failure or values is None else values[r])
+                    for r in range(self.world_size)]
+        self._collective(step, lambda: self.dist.scatter_object_list(box, sent, src=0,
+                                                                      group=self.group))
+        if error is not None:
+            self._raise_own(error)
+        verdict, value = box[0]
+        if verdict is not None:
+            r, reason = verdict
+            raise RunError(f"rank {r} failed: {reason}; no map was written (what the ranks "
+                           f"finished is kept in {self.partial} for --resume)")
+        return value
 
     def barrier(self, step: str) -> None:
         self._collective(step, lambda: self.dist.barrier(group=self.group))
@@ -418,6 +440,8 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
     ok[list(failed)] = False
 
     # 3. Localise and associate this rank's tiles; each finished tile is stored.
+    held: dict[str, Any] = {}  # what refinement needs later: rows, places, tiles
+
     def associate() -> dict[str, Any]:
         t0 = time.perf_counter()
         cameras.usable = ok
@@ -463,14 +487,17 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
                    "bearing": places.bearing_deg[own], "tiles": sent, "capped": capped,
                    "nested": nested}
         report.sent_bytes = len(pickle.dumps((payload, report), protocol=4))
+        held.update(local=local, places=places, tiles=tiles)
         return {"payload": payload, "report": report}
 
     sending, error = _attempt(associate)
     t_send = time.perf_counter()
     gathered = ranks.to_main("sending objects to rank 0", sending, error)
 
-    # 4. Rank 0 resolves the overlaps once and writes the map; every rank learns the verdict.
-    result_run: MapRun | None = None
+    # 4. Rank 0 resolves the overlaps once and sends each rank the labels of its images
+    # and the positions of their objects; a failure so far stops every rank here.
+    merged: dict[str, Any] | None = None
+    packages: list[dict[str, np.ndarray]] | None = None
     failure: tuple[int, str] | None = None
     if rank == 0:
         assert gathered is not None
@@ -478,38 +505,154 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
                        None)
         if failure is None:
             stats.add_time("exchange", time.perf_counter() - t_send)
+            resolved, error = _attempt(lambda: _resolve(gathered, setup, frame, ok, failed,
+                                                        stats, shown, tile_plan))
+            if error is not None:
+                failure = (0, _reason(error))
+            else:
+                merged, packages = resolved
+    package = ranks.scatter("sending labels to the ranks", packages, failure, error)
+
+    # 5. Each rank refines its tiles (the same refine_tile as one process) and sends the
+    # tiles' results to rank 0.
+    def refine() -> dict[str, Any]:
+        t0 = time.perf_counter()
+        report.label_bytes = len(pickle.dumps(package, protocol=4))
+        results = _refine_rank_tiles(package, held, images, frame, ok, opts, tile_plan,
+                                     rank) if opts.refine else []
+        rank_stats.add_time("refine", time.perf_counter() - t0)
+        report.seconds = dict(rank_stats.seconds)
+        report.sent_bytes += len(pickle.dumps(results, protocol=4))
+        return {"results": results, "report": report}
+
+    refining, error = _attempt(refine)
+    t_send = time.perf_counter()
+    refined = ranks.to_main("sending refined tiles to rank 0", refining, error)
+
+    # 6. Rank 0 assembles the tiles, scores the evidence and writes the map; every rank
+    # learns the verdict.
+    result_run: MapRun | None = None
+    if rank == 0:
+        assert refined is not None
+        failure = next(((r, why) for r, (why, _) in enumerate(refined) if why is not None),
+                       None)
+        if failure is None:
+            assert merged is not None
+            own = refined[0][1]["report"].seconds.get("refine", 0.0)
+            stats.add_time("refine", own)
+            stats.add_time("exchange", time.perf_counter() - t_send)
+            tiles = [_decode_results(value["results"], merged["table"], len(images))
+                     for _, value in refined]
             result_run, error = _attempt(lambda: _merge_and_write(
-                gathered, setup, frame, ok, failed, stats, src, out, shown))
+                merged, [t for part in tiles for t in part], setup, frame, ok, stats, src,
+                out, shown))
             if error is not None:
                 failure = (0, _reason(error))
     ranks.from_main("writing the map", failure, error)
 
-    # 5. The map is written: each rank removes its store, then rank 0 the folder.
+    # 7. The map is written: each rank removes its store, then rank 0 the folder.
     store.remove()
     ranks.barrier("removing the partial results")
     if rank != 0:
         return MapRun(None, [], main=False, stats=rank_stats)
-    assert holder is not None and result_run is not None
+    assert holder is not None and result_run is not None and refined is not None
     holder.remove()
-    result_run.ranks = [g[1]["report"] for g in gathered]  # type: ignore[index]
+    result_run.ranks = [value["report"] for _, value in refined]
     return result_run
 
 
-def _merge_and_write(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any,
-                     ok: np.ndarray, failed: dict[int, str], stats: MapStats, src: Path,
-                     out: Path, progress: MapProgress) -> MapRun:
-    """Rank 0: the ranks' detections and tile objects -> the one map, written."""
-    from geograph_cli.export.vector import write_layers
+# --- refinement on the ranks -----------------------------------------------------------------
+def _rank_labels(table: DetectionTable, labels: np.ndarray, fused: Any, images: np.ndarray
+                 ) -> dict[str, np.ndarray]:
+    """Rank 0: what a rank needs to refine its tiles, for its images (m,) sorted: the
+    labels of their detections (rank 0's rows, by image then decoder order) as indices
+    into objects (K_r,) global object ids with their fused pos (K_r, 2) m, and counts
+    (m,) rows per image (so the rank can pair them with its own rows)."""
+    rows = np.flatnonzero(np.isin(table.image, images))
+    lab = labels[rows]
+    objects, local = np.unique(lab[lab >= 0], return_inverse=True)
+    out = np.full(len(rows), -1, dtype=np.int32)
+    out[lab >= 0] = local
+    pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)[objects]
+    counts = np.bincount(np.searchsorted(images, table.image[rows]), minlength=len(images))
+    return {"labels": out, "objects": objects.astype(np.int64), "pos": pos,
+            "counts": counts.astype(np.int32)}
+
+
+def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], images: Any,
+                       frame: Any, ok: np.ndarray, options: MapOptions, plan: TilePlan,
+                       rank: int) -> list[dict[str, Any]]:
+    """A rank refines its tiles over its own rows (cores + margins) with rank 0's labels;
+    each tile's result with rows named (image, k-th detection of it) and global object
+    ids, as rank 0 names them."""
+    from geograph_cli.mapping.refine import RefineOptions
+    from geograph_cli.mapping.tiled_refine import map_tiles, refine_tiles
+
+    local: DetectionTable = held["local"]
+    tiles, cam_pos, margin = map_tiles(images, ok, frame, options)
+    mine = np.array([t for t, tile in enumerate(tiles)
+                     if plan.rank_of_cell(tile.col, tile.row) == rank], dtype=np.int64)
+    if not len(mine):
+        return []
+    wanted = plan.images_of(rank)
+    # Pair rank 0's rows with this rank's: the k-th detection of an image on both sides.
+    start = np.r_[0, np.cumsum(package["counts"])]
+    at = np.searchsorted(wanted, local.image)
+    first = np.searchsorted(local.image, local.image, side="left")
+    k = np.arange(len(local)) - first
+    known = (at < len(wanted)) & (wanted[np.minimum(at, len(wanted) - 1)] == local.image)
+    known &= k < package["counts"][np.minimum(at, len(wanted) - 1)]
+    labels = np.full(len(local), -1, dtype=np.int64)
+    labels[known] = package["labels"][start[at[known]] + k[known]]
+    settings = RefineOptions(sigma_gps_m=options.gps_sigma_m,
+                             sigma_heading_deg=options.heading_sigma_deg)
+    results = refine_tiles(tiles, margin, labels, package["pos"].reshape(-1, 2), local,
+                           held["places"], images, cam_pos, settings, which=mine)
+    out = []
+    for r in results:
+        image = local.image[r.rows]
+        out.append({"tile": r.tile, "objects": package["objects"][r.objects],
+                    "obj_pos": r.obj_pos, "uncertainty_m": r.uncertainty_m,
+                    "cameras": r.cameras, "camera_shift_m": r.camera_shift_m,
+                    "heading_shift_deg": r.heading_shift_deg, "image": image,
+                    "k": r.rows - first[r.rows], "det_shift_m": r.det_shift_m,
+                    "det_turn_deg": r.det_turn_deg, "outlier": r.outlier,
+                    "failure": r.failure})
+    return out
+
+
+def _decode_results(results: list[dict[str, Any]], table: DetectionTable, n_images: int
+                    ) -> list[Any]:
+    """Rank 0: a rank's tile results -> TileRefinements over rank 0's rows (a row rank 0
+    does not have, an image where the rank saw more boxes than its owner, is left out)."""
+    from geograph_cli.mapping.tiled_refine import TileRefinement
+
+    count = np.bincount(table.image, minlength=n_images)
+    out = []
+    for r in results:
+        image = np.asarray(r["image"], np.int64)
+        first = np.searchsorted(table.image, image, side="left")
+        good = r["k"] < count[image]
+        out.append(TileRefinement(
+            r["tile"], r["objects"], r["obj_pos"], r["uncertainty_m"], r["cameras"],
+            r["camera_shift_m"], r["heading_shift_deg"], (first + r["k"])[good],
+            r["det_shift_m"][good], r["det_turn_deg"][good], r["outlier"][good],
+            r["failure"]))
+    return out
+
+
+def _resolve(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any, ok: np.ndarray,
+             failed: dict[int, str], stats: MapStats, progress: MapProgress, plan: TilePlan
+             ) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
+    """Rank 0: the ranks' detections and tile objects -> the map's labels and fused
+    objects (overlaps resolved once), and each rank's labels for refinement."""
     from geograph_cli.mapping.associate import map_cameras, window_options
     from geograph_cli.mapping.global_association import (
         active_tiles,
         claim_detections,
         labels_from_objects,
     )
-    from geograph_cli.mapping.layers import map_layers
     from geograph_cli.mapping.merge import fuse_objects
-    from geograph_cli.mapping.provenance import map_tables
-    from geograph_cli.mapping.run import complete_map, single_view_messages
 
     t1 = time.perf_counter()
     options, images, inputs = setup.options, setup.images, setup.inputs
@@ -561,9 +704,29 @@ def _merge_and_write(gathered: list[tuple[str | None, Any]], setup: Any, frame: 
     if stats.capped:
         progress.issue(f"{stats.capped} association window(s) held more than --max-nodes "
                        f"({options.max_nodes}) detections: the nearest cameras were kept")
-    result = complete_map(labels, fused, table, places, images, ok, frame,
-                          setup.loaded.classes, options, stats, progress.issue, t1, progress)
-    for message in single_view_messages(scenes_ok, inputs.scene_names, images):
+    packages = [_rank_labels(table, labels, fused, plan.images_of(r))
+                for r in range(plan.world_size)]
+    merged = {"labels": labels, "fused": fused, "table": table, "places": places,
+              "scenes_ok": scenes_ok, "seconds": time.perf_counter() - t1}
+    return merged, packages
+
+
+def _merge_and_write(merged: dict[str, Any], tile_results: list[Any], setup: Any,
+                     frame: Any, ok: np.ndarray, stats: MapStats, src: Path, out: Path,
+                     progress: MapProgress) -> MapRun:
+    """Rank 0: the resolved map and the ranks' refined tiles -> the one map, written."""
+    from geograph_cli.export.vector import write_layers
+    from geograph_cli.mapping.layers import map_layers
+    from geograph_cli.mapping.provenance import map_tables
+    from geograph_cli.mapping.run import complete_map, single_view_messages
+
+    options, images, inputs = setup.options, setup.images, setup.inputs
+    # complete_map counts from t1 to refinement as merge time: the resolve step's.
+    t1 = time.perf_counter() - merged["seconds"]
+    result = complete_map(merged["labels"], merged["fused"], merged["table"],
+                          merged["places"], images, ok, frame, setup.loaded.classes, options,
+                          stats, progress.issue, t1, progress, tile_results)
+    for message in single_view_messages(merged["scenes_ok"], inputs.scene_names, images):
         progress.issue(message)
     t2 = time.perf_counter()
     progress.begin("write")
