@@ -267,3 +267,52 @@ def test_with_tiles_the_map_is_refined_tile_by_tile(noisy_street, tmp_path) -> N
     assert refined.stats.camera_shift_m > 0.3  # the noisy cameras moved
     whole = refine_map(plain.labels, pos, plain.table, plain.places, plain.images, settings)
     assert not np.array_equal(tiled.camera_shift_m, whole.camera_shift_m)
+
+
+def test_ranks_refining_their_tiles_give_the_one_process_refinement(city) -> None:
+    """Two ranks, in one process: rank 0's labels out, each rank's tiles over its own rows
+    (cores + margins), the results back (pickled, as gloo carries them), assembled."""
+    import pickle
+    from types import SimpleNamespace
+
+    from geograph_cli.geometry import LocalFrame
+    from geograph_cli.mapping.distributed import (
+        _decode_results,
+        _rank_labels,
+        _refine_rank_tiles,
+        plan_tiles,
+    )
+    from geograph_cli.mapping.options import MapOptions
+    from geograph_cli.mapping.tiled_refine import map_tiles, refine_options
+
+    frame = LocalFrame(34.0, -118.0)
+    lat, lon = frame.to_geo(city["gps"][:, 0], city["gps"][:, 1])
+    img = city["images"]
+    images = MapImages(img.ids, img.paths, lat, lon, img.heading_deg, img.height_m,
+                       img.cameras)
+    ok = np.ones(len(images), dtype=bool)
+    options = MapOptions(tile_size_m=TILE, tile_margin_m=MARGIN)
+    tiles, cam_pos, margin = map_tiles(images, ok, frame, options)
+    table, places, labels, start = city["table"], city["places"], city["labels"], city["start"]
+    one = assemble_tiles(refine_tiles(tiles, margin, labels, start, table, places, images,
+                                      cam_pos, refine_options(options)),
+                         start, places, len(images), 2.0)
+    plan = plan_tiles(cam_pos, TILE, MARGIN, 2)
+    fused = SimpleNamespace(east=start[:, 0], north=start[:, 1])
+    gathered = []
+    for rank in range(2):
+        mine = plan.images_of(rank)
+        assert len(mine) < len(images)  # a rank holds its tiles' rows, not the city's
+        package = pickle.loads(pickle.dumps(_rank_labels(table, labels, fused, mine)))
+        rows = np.flatnonzero(np.isin(table.image, mine))
+        held = {"local": table.take(rows),
+                "places": DetectionPlaces(places.pos[rows], places.cam[rows],
+                                          places.bearing_deg[rows])}
+        results = _refine_rank_tiles(package, held, images, frame, ok, options, plan, rank)
+        gathered += _decode_results(pickle.loads(pickle.dumps(results)), table, len(images))
+    assert sorted(r.tile for r in gathered) == list(range(len(tiles)))
+    ranked = assemble_tiles(gathered, start, places, len(images), 2.0)
+    for name in ("camera_shift_m", "heading_shift_deg", "obj_pos", "det_pos", "det_cam",
+                 "outlier"):
+        np.testing.assert_array_equal(getattr(ranked, name), getattr(one, name), name)
+

@@ -585,8 +585,7 @@ def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], ima
     """A rank refines its tiles over its own rows (cores + margins) with rank 0's labels;
     each tile's result with rows named (image, k-th detection of it) and global object
     ids, as rank 0 names them."""
-    from geograph_cli.mapping.refine import RefineOptions
-    from geograph_cli.mapping.tiled_refine import map_tiles, refine_tiles
+    from geograph_cli.mapping.tiled_refine import map_tiles, refine_options, refine_tiles
 
     local: DetectionTable = held["local"]
     tiles, cam_pos, margin = map_tiles(images, ok, frame, options)
@@ -604,10 +603,9 @@ def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], ima
     known &= k < package["counts"][np.minimum(at, len(wanted) - 1)]
     labels = np.full(len(local), -1, dtype=np.int64)
     labels[known] = package["labels"][start[at[known]] + k[known]]
-    settings = RefineOptions(sigma_gps_m=options.gps_sigma_m,
-                             sigma_heading_deg=options.heading_sigma_deg)
     results = refine_tiles(tiles, margin, labels, package["pos"].reshape(-1, 2), local,
-                           held["places"], images, cam_pos, settings, which=mine)
+                           held["places"], images, cam_pos, refine_options(options),
+                           which=mine)
     out = []
     for r in results:
         image = local.image[r.rows]

@@ -42,13 +42,14 @@ from geograph_cli.mapping.global_association import labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
-from geograph_cli.mapping.refine import RefineError, RefineOptions, refine_map
+from geograph_cli.mapping.refine import RefineError, refine_map
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
 from geograph_cli.mapping.tiled_refine import (
     TileRefinement,
     assemble_tiles,
     map_tiles,
+    refine_options,
     refine_tiles,
 )
 from geograph_cli.mapping.tiles import Tile
@@ -211,8 +212,7 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
     the tiles already refined (torchrun ranks). Returns labels, objects, the detections'
     refined places and the per-image (camera shift (M, 2) m, heading shift (M,) deg)."""
     pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)
-    settings = RefineOptions(sigma_gps_m=options.gps_sigma_m,
-                             sigma_heading_deg=options.heading_sigma_deg)
+    settings = refine_options(options)
     if tiled is not None and (len(tiled[0]) > 1 or tile_results is not None):
         tiles, cam_pos, margin = tiled
         if tile_results is None:

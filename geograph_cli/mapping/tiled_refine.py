@@ -211,6 +211,12 @@ def refine_tiles(tiles: list[Tile], margin_m: float, labels: np.ndarray, obj_pos
                         places, images, cam_pos, options) for t in chosen]
 
 
+def refine_options(options: MapOptions) -> RefineOptions:
+    """The adjustment's settings from the map's (--gps-sigma, --heading-sigma)."""
+    return RefineOptions(sigma_gps_m=options.gps_sigma_m,
+                         sigma_heading_deg=options.heading_sigma_deg)
+
+
 def map_tiles(images: MapImages, ok: np.ndarray, frame: LocalFrame, options: MapOptions
               ) -> tuple[list[Tile], np.ndarray, float]:
     """The tiles of a map's usable cameras as association makes them (--tile-size,
