@@ -56,11 +56,11 @@ def stage_seconds(summary: str) -> dict[str, float]:
 
 
 def rank_rows(summary: str) -> list[list[str]]:
-    """The rows of the ranks table (rank, tiles, images read, ..., associate s)."""
+    """The rows of the ranks table (rank, tiles, images read, ..., associate s, refine s)."""
     rows = []
     for line in summary.splitlines():
         cells = [c.strip() for c in re.split(r"[│|]", line) if c.strip()]
-        if len(cells) == 11 and cells[0].isdigit():
+        if len(cells) == 13 and cells[0].isdigit():
             rows.append(cells)
     return rows
 
@@ -155,10 +155,11 @@ def main() -> None:
     print(f"images read by all ranks: {read} for {args.images} images "
           f"(x{read / args.images:.2f} from the margins)")
     for r in rows:
-        images, detect = int(r[2]), float(r[9])
+        images, detect = int(r[2]), float(r[10])
         per = detect / images if images else float("nan")
         print(f"rank {r[0]}: {r[1]} tiles, {images} images read, {r[5]} detections, "
-              f"sent {r[7]} KiB, detect {detect:.1f} s ({per * 1000:.0f} ms per image)")
+              f"sent {r[7]} KiB, got {r[8]} KiB of labels, detect {detect:.1f} s "
+              f"({per * 1000:.0f} ms per image), refine {r[12]} s")
     print(f"largest object distance between the two maps: {gap:.4f} m")
 
 

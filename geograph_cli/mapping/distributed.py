@@ -16,14 +16,21 @@ Launched by ``torchrun --nnodes N --nproc-per-node K -m geograph_cli map ...`` (
 4. Each rank sends rank 0 (``gather_object`` over gloo) the detections of the images in
    its tiles' cores and its tiles' objects as (image, k-th detection of that image).
    Rank 0 resolves the overlap once: tiles in order, a detection claimed by an earlier
-   tile is not given to a later one (exactly the one-process rule), then fuses, refines,
-   scores and writes the one map atomically.
+   tile is not given to a later one (exactly the one-process rule), and fuses.
+5. Rank 0 sends each rank (``scatter_object_list``) the labels of the detections of the
+   rank's images (cores + margins) and the fused positions of their objects; each rank
+   refines its tiles (mapping.tiled_refine.refine_tile over its own rows: the objects in
+   a tile's core + margin with the views of the tile's cameras) and sends rank 0 each
+   tile's results: its own objects, its core cameras' poses, its detections' places.
+6. Rank 0 assembles the tiles (tiled_refine.assemble_tiles, as one process does), scores
+   the evidence and writes the one map atomically.
 
 Every step ends in a collective that carries each rank's status, so a rank that fails
 (a bad file, a full disk) makes every rank stop with its rank and reason and nothing is
-written; a rank that dies outright is reported by torchrun, and ``--resume`` continues.
-Rank 0 refines the whole map at once (the same adjustment as one process), so a
-torchrun map equals the one-process map with the same ``--tile-size``.
+written; a rank that dies outright is reported by torchrun, and ``--resume`` continues
+(refinement is not stored: it is cheap next to detection and is simply redone). The
+ranks run the same per-tile code as one process with the same ``--tile-size``, so a
+torchrun map equals the one-process map.
 """
 
 from __future__ import annotations
