@@ -114,3 +114,19 @@ def test_interrupted_last_round_resumes_to_the_same_map(street, tmp_path,
     np.testing.assert_array_equal(resumed.labels, whole.labels)
     np.testing.assert_allclose(resumed.fused.east, whole.fused.east)
     np.testing.assert_allclose(resumed.fused.north, whole.fused.north)
+
+
+def test_rounds_of_a_tiled_map_refine_in_tiles(street, tmp_path, monkeypatch) -> None:
+    real = map_run_module.refine_stage
+    tiled_args = []
+
+    def spy(*args, **kwargs):  # noqa: ANN002, ANN003, ANN202
+        tiled_args.append(args[8] if len(args) > 8 else kwargs.get("tiled"))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(map_run_module, "refine_stage", spy)
+    TruthRun(street).run(tmp_path / "t", edges="mean", association_rounds=2,
+                         tile_size_m=30.0, tile_margin_m=60.0, window_radius_m=20.0)
+    # Between the rounds and at the end: each time with the map's tiles.
+    assert len(tiled_args) == 2
+    assert all(t is not None and len(t[0]) > 1 for t in tiled_args)

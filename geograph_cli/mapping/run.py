@@ -139,8 +139,8 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     if options.association == "windows":
         cameras = map_cameras(images, frame)
         cameras.usable = ok
-        labels, fused = associate_in_rounds(gnn, cameras, table, places, images, store,
-                                            options, capped)
+        labels, fused = associate_in_rounds(gnn, cameras, table, places, images, frame,
+                                            store, options, capped)
         t1 = time.perf_counter()
     else:
         scorer = combined_scorer(gnn, GeometryEdgeScorer(places.pos, places.cam, table.image),
@@ -163,8 +163,9 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
 
 
 def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTable,
-                        places: DetectionPlaces, images: MapImages, store: PartialStore,
-                        options: MapOptions, on_capped: Callable[[int], None] | None = None
+                        places: DetectionPlaces, images: MapImages, frame: LocalFrame,
+                        store: PartialStore, options: MapOptions,
+                        on_capped: Callable[[int], None] | None = None
                         ) -> tuple[np.ndarray, FusedObjects]:
     """Window association in options.rounds() rounds: labels (N,) and fused objects.
 
@@ -191,9 +192,13 @@ def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTab
                              table.label, table.image)
         if not last and len(fused.east):
             # A failed solve keeps the GPS places (refine_stage's own fallback), silently:
-            # the final refinement reports it if it fails again.
+            # the final refinement reports it if it fails again. Tile by tile as the final
+            # one, so a tiled map refines in tiles throughout.
+            usable = (cameras.usable if cameras.usable is not None
+                      else np.ones(len(images), dtype=bool))
+            tiled = map_tiles(images, usable, frame, options) if options.tile_size_m else None
             seen = refine_stage(labels, fused, table, places, images, options, MapStats(),
-                                lambda message: None)[2]
+                                lambda message: None, tiled)[2]
     return labels, fused
 
 
