@@ -12,8 +12,9 @@ import pytest
 import shapely
 
 from geograph_cli.data.index import PreparedDataset
-from geograph_cli.evaluation.map import truth_objects
+from geograph_cli.evaluation.map import map_split, truth_objects
 from geograph_cli.export import objects_layer, write_layers
+from geograph_cli.export.qgis import meta_table
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.model.checkpoint import LAST_NAME, Checkpoint, load_checkpoint, save_checkpoint
 from geograph_cli.training.tasks import build_task
@@ -234,3 +235,39 @@ def test_shared_images_count_once_for_detection_map(tiny) -> None:
     assert ev.n_scenes == 2 * len(test_scenes) and ev.n_views == 2 * n_images
     assert len(ours.edges) == len(ev.evaluators["geometry"].edges)
     assert ev.evaluators["geometry"].predictions is ours.predictions
+
+
+def _with_meta(path: Path, layer, split: str | None) -> None:  # noqa: ANN001
+    options = json.dumps({"split": split, "score_thr": 0.3})
+    write_layers(path, {"objects": layer}, overwrite=True,
+                 tables={"meta": meta_table({"geograph_version": "0", "options": options})})
+
+
+def test_map_split_reads_the_maps_own_split(tmp_path) -> None:
+    layer = objects_layer(np.array([34.1]), np.array([-118.1]), np.ones(1), np.full(1, 2),
+                          np.ones(1))
+    _with_meta(tmp_path / "all.gpkg", layer, None)
+    _with_meta(tmp_path / "val.gpkg", layer, "val")
+    write_layers(tmp_path / "plain.gpkg", {"objects": layer})
+    write_layers(tmp_path / "m.geojson", {"objects": layer})
+    assert map_split(tmp_path / "all.gpkg") == "all"
+    assert map_split(tmp_path / "val.gpkg") == "val"
+    assert map_split(tmp_path / "plain.gpkg") is None  # no meta table: another tool's map
+    assert map_split(tmp_path / "m.geojson") is None
+
+
+def test_eval_scores_the_split_the_map_was_made_from(cli, tiny, tmp_path) -> None:
+    # A map of the whole dataset must not be scored against the test split alone.
+    _shifted_map(tiny, tmp_path / "m.gpkg", shift_m=0.0, drop=0)
+    whole = gpd.read_file(tmp_path / "m.gpkg", layer="objects")
+    _with_meta(tmp_path / "m.gpkg", whole, None)
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"])
+    assert res.code == 0, res.stderr
+    assert "vs split all" in res.stdout and "the one m.gpkg was made from" in res.stderr
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+              "--split", "test")
+    assert res.code == 0 and "vs split test" in res.stdout
+    # Without a meta table (another tool's map) the default stays the test split.
+    write_layers(tmp_path / "plain.gpkg", {"objects": whole})
+    res = cli("eval", "--haversine", tmp_path / "plain.gpkg", "--truth", tiny["data"])
+    assert res.code == 0 and "vs split test" in res.stdout

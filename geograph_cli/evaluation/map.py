@@ -66,6 +66,24 @@ def split_image_ids(dataset: PreparedDataset, split: str | None) -> set[str]:
     return ids
 
 
+def map_split(path: Path) -> str | None:
+    """The split a map was made from, as its GeoPackage ``meta`` records it: a split
+    name, 'all' (the whole input) or None when the map does not say (another format, an
+    older map or another tool's)."""
+    import json
+
+    from geograph_cli.export.vector import read_meta
+
+    options = read_meta(path).get("options")
+    if options is None:
+        return None
+    try:
+        split = json.loads(options).get("split", "")
+    except (ValueError, AttributeError):
+        return None
+    return "all" if split is None else str(split) if split != "" else None
+
+
 def truth_objects(dataset: PreparedDataset, split: str | None,
                   classes: set[str] | None = None) -> TruthObjects:
     """The true objects seen in a split's images: unique instance ids with a known position.

@@ -188,6 +188,23 @@ def read_layer(path: Path, layer: str | None = None) -> gpd.GeoDataFrame:
     return frame
 
 
+def read_meta(path: Path) -> dict[str, str]:
+    """A map GeoPackage's ``meta`` table (key -> value); {} for other formats or a
+    GeoPackage without one (e.g. written by another tool)."""
+    path = Path(path)
+    if path.suffix.lower() not in MULTI_LAYER or not path.is_file():
+        return {}
+    try:
+        if "meta" not in pyogrio.list_layers(path)[:, 0]:
+            return {}
+        table = pyogrio.read_dataframe(path, layer="meta", read_geometry=False)
+    except (OSError, pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError):
+        return {}
+    if not {"key", "value"} <= set(table.columns):
+        return {}
+    return {str(k): str(v) for k, v in zip(table["key"], table["value"], strict=True)}
+
+
 def _in_wgs84(frame: gpd.GeoDataFrame) -> gpd.GeoDataFrame:
     """The layer in EPSG:4326 (a layer without a CRS is taken to be in it already)."""
     if frame.crs is None:

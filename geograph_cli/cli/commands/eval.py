@@ -27,8 +27,9 @@ def eval_command(
                                     "and --haversine: the newest runs/*/best.pt, as map)."),
     data: Path = typer.Option(None, "--data", help="Prepared folder to run --model on."),
     device: DeviceOption = "auto",
-    split: str = typer.Option("test", "--split", metavar="SPLIT",
-                              help="Split to score ('all' for every image)."),
+    split: str = typer.Option(None, "--split", metavar="SPLIT",
+                              help="Split to score ('all' for every image; default: the "
+                                   "split a .gpkg map was made from, else test)."),
     max_dist: float = typer.Option(4.0, "--max-dist",
                                    help="Match radius (metres) for the map's geo error."),
     views: int = typer.Option(None, "--views", help="Cut each scene to its first K views."),
@@ -93,6 +94,8 @@ def eval_command(
         names = (HAVERSINE_PLOTS if haversine else ()) + (MODEL_PLOTS if model else ())
         for name in names:
             output_file(plots / name, overwrite)
+    if split is None:
+        split = _default_split(haversine)
     split_name = None if split == "all" else split
 
     payload: dict[str, Any] = {"split": split}
@@ -131,6 +134,19 @@ def eval_command(
         written.append(json_out)
     if written:
         info(f"wrote {', '.join(str(p) for p in written)}")
+
+
+def _default_split(haversine: Path | None) -> str:
+    """--split left out: a map's own split (its GeoPackage meta), else 'test'."""
+    if haversine is not None and haversine.is_file():
+        from geograph_cli.evaluation.map import map_split
+
+        own = map_split(haversine)
+        if own is not None:
+            info(f"scoring split {own!r}, the one {haversine.name} was made from "
+                 "(--split to choose)")
+            return own
+    return "test"
 
 
 def register(app: typer.Typer) -> None:
