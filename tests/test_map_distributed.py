@@ -34,8 +34,9 @@ from geograph_cli.mapping.store import (
 
 # Random weights score about 0.01 everywhere: a low threshold keeps detections to map.
 # Tiles of 40 m with 20 m of margin: each rank reads its cores and margins, not the street.
+# The default --association-rounds (2): the ranks refine and re-associate between rounds.
 MAP_ARGS = ["--score-thr", "0.005", "--workers", "0", "--tile-size", "40", "--tile-margin",
-            "20", "--window-radius", "12", "--association-rounds", "1"]
+            "20", "--window-radius", "12"]
 TILE_SIZE, MARGIN = 40.0, 20.0
 
 
@@ -86,9 +87,9 @@ def test_settings_a_torchrun_map_cannot_honour_are_refused() -> None:
         check_distributed_options(MapOptions(tile_size_m=50.0, association="scenes"))
     with pytest.raises(UsageError, match="--viz"):
         check_distributed_options(MapOptions(tile_size_m=50.0, viz=Path("v")))
-    with pytest.raises(UsageError, match="--association-rounds"):
-        check_distributed_options(MapOptions(tile_size_m=50.0, association_rounds=2))
-    check_distributed_options(MapOptions(tile_size_m=50.0))  # the default: one round there
+    # Association rounds run under torchrun as in one process (the default, 2, or more).
+    check_distributed_options(MapOptions(tile_size_m=50.0))
+    check_distributed_options(MapOptions(tile_size_m=50.0, association_rounds=3))
 
 
 def test_one_process_refuses_to_resume_a_torchrun_store(tmp_path) -> None:

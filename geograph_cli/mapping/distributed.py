@@ -22,8 +22,18 @@ Launched by ``torchrun --nnodes N --nproc-per-node K -m geograph_cli map ...`` (
    refines its tiles (mapping.tiled_refine.refine_tile over its own rows: the objects in
    a tile's core + margin with the views of the tile's cameras) and sends rank 0 each
    tile's results: its own objects, its core cameras' poses, its detections' places.
-6. Rank 0 assembles the tiles (tiled_refine.assemble_tiles, as one process does), scores
-   the evidence and writes the one map atomically.
+6. Rank 0 assembles the tiles (tiled_refine.assemble_tiles, as one process does). With
+   --association-rounds R (default 2, as one process) steps 3-6 run R times: after a
+   round before the last, rank 0 sends each rank (``scatter_object_list``) the refined
+   pose of each detection of its images (camera shift and heading shift, 3 float64 per
+   detection, in rank 0's rows' order with per-image counts), each rank rebuilds its
+   detections' places with tiled_refine.shifted_places (as assemble_tiles does in one
+   process) and associates its tiles again, geometry scored on those places and the
+   GNN's window scores kept from round 1 (one CachedEdgeScorer per rank). The ranks send
+   their rows once (round 1); later rounds send only their tiles' objects. Only the last
+   round's tiles are stored for --resume (the earlier rounds are recomputed, as in one
+   process).
+7. After the last round rank 0 scores the evidence and writes the one map atomically.
 
 Every step ends in a collective that carries each rank's status, so a rank that fails
 (a bad file, a full disk) makes every rank stop with its rank and reason and nothing is
@@ -132,9 +142,6 @@ def check_distributed_options(options: MapOptions) -> None:
     if options.viz is not None:
         raise UsageError("--viz: scene pictures are not drawn under torchrun (rank 0 would "
                          "read every image); run without torchrun to draw them")
-    if options.association_rounds not in (None, 1):
-        raise UsageError("--association-rounds: under torchrun association runs one round "
-                         "(later rounds would need the refined cameras on every rank)")
 
 
 # --- what a rank reports -------------------------------------------------------------------
@@ -142,8 +149,10 @@ def check_distributed_options(options: MapOptions) -> None:
 class RankReport:
     """One rank's share: tiles, images read (cores + margins), images in its own cores,
     images detected by this run (the rest came from its store), detections, objects it
-    sent, bytes it sent to rank 0 (objects, then refined tiles), bytes of labels and
-    object positions it got back for refinement, and seconds per stage."""
+    sent (the last round's), bytes it sent to rank 0 (rows and objects, then refined
+    tiles; every round), bytes of labels and object positions it got back for refinement
+    and, between rounds, of its detections' refined poses, and seconds per stage (every
+    round's added up)."""
 
     rank: int
     tiles: int = 0
@@ -282,9 +291,9 @@ class _Ranks:
         self._collective(step, lambda: self.dist.barrier(group=self.group))
 
 
-def _attempt(call: Callable[[], Any]) -> tuple[Any, Exception | None]:
+def _attempt(call: Callable[..., Any], *args: Any) -> tuple[Any, Exception | None]:
     try:
-        return call(), None
+        return call(*args), None
     except Exception as exc:  # reported to every rank by the next collective
         return None, exc
 
@@ -386,6 +395,7 @@ def distributed_map_run(src: Path, model: Path, out: Path, options: MapOptions,
 def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
                      progress: MapProgress, ctx: Any) -> MapRun:
     from geograph_cli.mapping.associate import (
+        CachedEdgeScorer,
         GeometryEdgeScorer,
         ModelEdgeScorer,
         combined_scorer,
@@ -449,116 +459,154 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
     ok = np.ones(len(images), dtype=bool)
     ok[list(failed)] = False
 
-    # 3. Localise and associate this rank's tiles; each finished tile is stored.
-    held: dict[str, Any] = {}  # what refinement needs later: rows, places, tiles
-
-    def associate() -> dict[str, Any]:
-        t0 = time.perf_counter()
-        cameras.usable = ok
-        tiles = active_tiles(cameras, window)
-        keep = nested_duplicates(table, opts.nested_overlap)
-        nested = int((~keep & (tile_plan.owner_rank[table.image] == rank)).sum())
-        local = table.take(keep)
-        places = localise_detections(net, images, local, frame)
-        scorer = combined_scorer(ModelEdgeScorer(net, images, local, frame),
-                                 GeometryEdgeScorer(places.pos, places.cam, local.image),
-                                 opts.edges)
-        per_camera = detections_by_camera(np.asarray(local.image), len(images))
-        done = store.load_scene_groups()
-        for message in store.take_dropped():
-            shown.issue(message)
-        capped = 0
-
-        def count_capped(n: int) -> None:
-            nonlocal capped
-            capped += n
-
-        sent: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
-        for t, tile in enumerate(tiles):
-            if tile_plan.rank_of_cell(tile.col, tile.row) != rank:
-                continue
-            if t in done:
-                kept = done[t]
-            else:
-                assert opts.cluster is not None and opts.edge_thr is not None
-                kept = owned_tile_objects(t, tiles, cameras, local.image, local.score,
-                                          places.pos, scorer, opts.cluster, opts.edge_thr,
-                                          window, per_camera, count_capped)
-                store.save_scenes(np.array([t], np.int64), [kept],
-                                  [np.array([float(local.score[g].mean()) for g in kept])])
-            sent[t] = _encode_objects(kept, local)
-            report.objects += len(kept)
-        own = tile_plan.owner_rank[local.image] == rank
-        rank_stats.add_time("associate", time.perf_counter() - t0)
-        report.detections = len(local)
-        report.seconds = dict(rank_stats.seconds)
-        payload = {"rows": {c: getattr(local, c)[own] for c in SENT_COLUMNS},
-                   "pos": places.pos[own], "cam": places.cam[own],
-                   "bearing": places.bearing_deg[own], "tiles": sent, "capped": capped,
-                   "nested": nested}
-        report.sent_bytes = len(pickle.dumps((payload, report), protocol=4))
-        held.update(local=local, places=places, tiles=tiles)
-        return {"payload": payload, "report": report}
-
-    sending, error = _attempt(associate)
-    t_send = time.perf_counter()
-    gathered = ranks.to_main("sending objects to rank 0", sending, error)
-
-    # 4. Rank 0 resolves the overlaps once and sends each rank the labels of its images
-    # and the positions of their objects; a failure so far stops every rank here.
-    merged: dict[str, Any] | None = None
-    packages: list[dict[str, np.ndarray]] | None = None
-    failure: tuple[int, str] | None = None
-    if rank == 0:
-        assert gathered is not None
-        failure = next(((r, why) for r, (why, _) in enumerate(gathered) if why is not None),
-                       None)
-        if failure is None:
-            stats.add_time("exchange", time.perf_counter() - t_send)
-            resolved, error = _attempt(lambda: _resolve(gathered, setup, frame, ok, failed,
-                                                        stats, shown, tile_plan))
-            if error is not None:
-                failure = (0, _reason(error))
-            else:
-                merged, packages = resolved
-    package = ranks.scatter("sending labels to the ranks", packages, failure, error)
-
-    # 5. Each rank refines its tiles (the same refine_tile as one process) and sends the
-    # tiles' results to rank 0.
-    def refine() -> dict[str, Any]:
-        t0 = time.perf_counter()
-        report.label_bytes = len(pickle.dumps(package, protocol=4))
-        results = _refine_rank_tiles(package, held, images, frame, ok, opts, tile_plan,
-                                     rank) if opts.refine else []
-        rank_stats.add_time("refine", time.perf_counter() - t0)
-        report.seconds = dict(rank_stats.seconds)
-        report.sent_bytes += len(pickle.dumps(results, protocol=4))
-        return {"results": results, "report": report}
-
-    refining, error = _attempt(refine)
-    t_send = time.perf_counter()
-    refined = ranks.to_main("sending refined tiles to rank 0", refining, error)
-
-    # 6. Rank 0 assembles the tiles, scores the evidence and writes the map; every rank
-    # learns the verdict.
+    # 3.-6. Association in rounds, as one process (mapping.run.associate_in_rounds): each
+    # round every rank associates its tiles, rank 0 resolves the overlaps and sends the
+    # labels, every rank refines its tiles, rank 0 assembles them; between rounds rank 0
+    # sends each rank its detections' refined poses, and the next round scores geometry
+    # on the refined places. The last round's refinement and assembly make the map.
+    rounds = opts.rounds()
+    held: dict[str, Any] = {}  # this rank's rows, places (GPS, refined), tiles, scorer
+    main: dict[str, Any] = {}  # rank 0: every owner's rows and places, gathered once
     result_run: MapRun | None = None
-    if rank == 0:
-        assert refined is not None
-        failure = next(((r, why) for r, (why, _) in enumerate(refined) if why is not None),
-                       None)
-        if failure is None:
-            assert merged is not None
-            own = refined[0][1]["report"].seconds.get("refine", 0.0)
-            stats.add_time("refine", own)
-            stats.add_time("exchange", time.perf_counter() - t_send)
-            tiles = [_decode_results(value["results"], merged["table"], len(images))
-                     for _, value in refined]
-            result_run, error = _attempt(lambda: _merge_and_write(
-                merged, [t for part in tiles for t in part], setup, frame, ok, stats, src,
-                out, shown))
-            if error is not None:
-                failure = (0, _reason(error))
-    ranks.from_main("writing the map", failure, error)
+    refined: list[tuple[str | None, Any]] | None = None
+    for r in range(rounds):
+        last = r == rounds - 1
+        step = "" if r == 0 else f", round {r + 1}"
+
+        def associate(r: int = r, last: bool = last) -> dict[str, Any]:
+            t0 = time.perf_counter()
+            if r == 0:
+                cameras.usable = ok
+                keep = nested_duplicates(table, opts.nested_overlap)
+                local = table.take(keep)
+                places = localise_detections(net, images, local, frame)
+                gnn: Any = ModelEdgeScorer(net, images, local, frame)
+                if rounds > 1 and opts.edges != "geometry":  # the GNN's scores, kept
+                    gnn = CachedEdgeScorer(gnn, local.image)
+                held.update(local=local, places=places, seen=places, gnn=gnn,
+                            tiles=active_tiles(cameras, window),
+                            per_camera=detections_by_camera(np.asarray(local.image),
+                                                            len(images)),
+                            nested=int((~keep & (tile_plan.owner_rank[table.image] == rank))
+                                       .sum()))
+            local, seen, tiles = held["local"], held["seen"], held["tiles"]
+            scorer = combined_scorer(held["gnn"],
+                                     GeometryEdgeScorer(seen.pos, seen.cam, local.image),
+                                     opts.edges)
+            # Only the last round is stored (and counts capped windows), as in one process.
+            done = store.load_scene_groups() if last else {}
+            for message in store.take_dropped():
+                shown.issue(message)
+            capped = 0
+
+            def count_capped(n: int) -> None:
+                nonlocal capped
+                capped += n
+
+            sent: dict[int, tuple[np.ndarray, np.ndarray, np.ndarray]] = {}
+            report.objects = 0
+            for t, tile in enumerate(tiles):
+                if tile_plan.rank_of_cell(tile.col, tile.row) != rank:
+                    continue
+                if t in done:
+                    kept = done[t]
+                else:
+                    assert opts.cluster is not None and opts.edge_thr is not None
+                    kept = owned_tile_objects(t, tiles, cameras, local.image, local.score,
+                                              seen.pos, scorer, opts.cluster, opts.edge_thr,
+                                              window, held["per_camera"],
+                                              count_capped if last else None)
+                    if last:
+                        store.save_scenes(np.array([t], np.int64), [kept],
+                                          [np.array([float(local.score[g].mean())
+                                                     for g in kept])])
+                sent[t] = _encode_objects(kept, local)
+                report.objects += len(kept)
+            rank_stats.add_time("associate", time.perf_counter() - t0)
+            report.detections = len(local)
+            report.seconds = dict(rank_stats.seconds)
+            payload: dict[str, Any] = {"tiles": sent, "capped": capped}
+            if r == 0:  # the rows and their GPS places go to rank 0 once
+                own = tile_plan.owner_rank[local.image] == rank
+                places = held["places"]
+                payload.update(rows={c: getattr(local, c)[own] for c in SENT_COLUMNS},
+                               pos=places.pos[own], cam=places.cam[own],
+                               bearing=places.bearing_deg[own], nested=held["nested"])
+            report.sent_bytes += len(pickle.dumps((payload, report), protocol=4))
+            return {"payload": payload, "report": report}
+
+        sending, error = _attempt(associate)
+        t_send = time.perf_counter()
+        gathered = ranks.to_main("sending objects to rank 0" + step, sending, error)
+
+        # Rank 0 resolves the overlaps once and sends each rank the labels of its images
+        # and the positions of their objects; a failure so far stops every rank here.
+        merged: dict[str, Any] | None = None
+        packages: list[Any] | None = None
+        failure: tuple[int, str] | None = None
+        if rank == 0:
+            assert gathered is not None
+            failure = next(((k, why) for k, (why, _) in enumerate(gathered)
+                            if why is not None), None)
+            if failure is None:
+                stats.add_time("exchange", time.perf_counter() - t_send)
+                resolved, error = _attempt(_resolve, gathered, main, setup, frame, ok,
+                                           failed, stats, shown, tile_plan, last)
+                if error is not None:
+                    failure = (0, _reason(error))
+                else:
+                    merged, packages = resolved
+        package = ranks.scatter("sending labels to the ranks" + step, packages, failure,
+                                error)
+
+        # Each rank refines its tiles (the same refine_tile as one process) and sends the
+        # tiles' results to rank 0 (a round before the last always refines: rounds() is 1
+        # without refinement).
+        def refine(package: Any = package) -> dict[str, Any]:
+            t0 = time.perf_counter()
+            report.label_bytes += len(pickle.dumps(package, protocol=4))
+            results = _refine_rank_tiles(package, held, images, frame, ok, opts, tile_plan,
+                                         rank) if opts.refine else []
+            rank_stats.add_time("refine", time.perf_counter() - t0)
+            report.seconds = dict(rank_stats.seconds)
+            report.sent_bytes += len(pickle.dumps(results, protocol=4))
+            return {"results": results, "report": report}
+
+        refining, error = _attempt(refine)
+        t_send = time.perf_counter()
+        refined = ranks.to_main("sending refined tiles to rank 0" + step, refining, error)
+
+        # Rank 0 assembles the tiles: after the last round it scores the evidence and
+        # writes the map, before it it sends each rank the refined poses of its rows.
+        shifts: list[Any] | None = None
+        if rank == 0:
+            assert refined is not None
+            failure = next(((k, why) for k, (why, _) in enumerate(refined)
+                            if why is not None), None)
+            if failure is None:
+                assert merged is not None
+                stats.add_time("exchange", time.perf_counter() - t_send)
+                tiles = [_decode_results(value["results"], merged["table"], len(images))
+                         for _, value in refined]
+                results = [t for part in tiles for t in part]
+                if last:
+                    own = refined[0][1]["report"].seconds.get("refine", 0.0)
+                    stats.add_time("refine", own)  # every round's, rank 0's tiles
+                    result_run, error = _attempt(_merge_and_write, merged, results, setup,
+                                                 frame, ok, stats, src, out, shown)
+                else:
+                    shifts, error = _attempt(_round_shifts, merged, results, tile_plan,
+                                             stats)
+                if error is not None:
+                    failure = (0, _reason(error))
+        if last:
+            ranks.from_main("writing the map", failure, error)
+        else:
+            mine_shift = ranks.scatter("sending refined places to the ranks" + step, shifts,
+                                       failure, error)
+            # No object in the round: the places stay (as one process skips refinement).
+            if mine_shift is not None:
+                held["seen"] = _refined_places(mine_shift, held, tile_plan, rank)
 
     # 7. The map is written: each rank removes its store, then rank 0 the folder.
     store.remove()
@@ -578,15 +626,72 @@ def _rank_labels(table: DetectionTable, labels: np.ndarray, fused: Any, images: 
     labels of their detections (rank 0's rows, by image then decoder order) as indices
     into objects (K_r,) global object ids with their fused pos (K_r, 2) m, and counts
     (m,) rows per image (so the rank can pair them with its own rows)."""
-    rows = np.flatnonzero(np.isin(table.image, images))
+    rows, counts = _rows_of(table, images)
     lab = labels[rows]
     objects, local = np.unique(lab[lab >= 0], return_inverse=True)
     out = np.full(len(rows), -1, dtype=np.int32)
     out[lab >= 0] = local
     pos = np.stack([fused.east, fused.north], axis=1).reshape(-1, 2)[objects]
+    return {"labels": out, "objects": objects.astype(np.int64), "pos": pos, "counts": counts}
+
+
+def _rows_of(table: DetectionTable, images: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Rank 0's rows (n,) of the images (m,) sorted, by image then decoder order, and
+    their counts (m,) int32 per image (so a rank can pair them with its own rows)."""
+    rows = np.flatnonzero(np.isin(table.image, images))
     counts = np.bincount(np.searchsorted(images, table.image[rows]), minlength=len(images))
-    return {"labels": out, "objects": objects.astype(np.int64), "pos": pos,
-            "counts": counts.astype(np.int32)}
+    return rows, counts.astype(np.int32)
+
+
+def _pair_rows(counts: np.ndarray, wanted: np.ndarray, local: DetectionTable
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A rank's rows (n,) paired with rank 0's rows of its images wanted (m,) sorted
+    (counts (m,) per image, _rows_of): the k-th detection of an image on both sides.
+    Returns known (n,) bool, the index (n,) into rank 0's rows (valid where known) and
+    first (n,) the local row where each row's image starts."""
+    start = np.r_[0, np.cumsum(counts)]
+    at = np.minimum(np.searchsorted(wanted, local.image), max(len(wanted) - 1, 0))
+    first = np.searchsorted(local.image, local.image, side="left")
+    k = np.arange(len(local)) - first
+    if not len(wanted):
+        return np.zeros(len(local), dtype=bool), np.zeros(len(local), np.int64), first
+    known = (wanted[at] == local.image) & (k < counts[at])
+    return known, np.where(known, start[at] + k, 0), first
+
+
+def _round_shifts(merged: dict[str, Any], results: list[Any], plan: TilePlan,
+                  stats: MapStats) -> list[dict[str, np.ndarray]] | None:
+    """Rank 0, between rounds: each rank's rows' refined poses from the assembled tiles,
+    the shift (n, 2) m and turn (n,) deg of each detection's camera (the tile giving
+    its place: tiled_refine.detection_shifts, as assemble_tiles), with counts (m,) per
+    image to pair them; None when the round found no object (the places stay)."""
+    from geograph_cli.mapping.tiled_refine import detection_shifts
+
+    t0 = time.perf_counter()
+    if not len(merged["fused"].east):
+        return None
+    shift, turn, _ = detection_shifts(results, len(merged["table"]))
+    out = []
+    for r in range(plan.world_size):
+        rows, counts = _rows_of(merged["table"], plan.images_of(r))
+        out.append({"shift": shift[rows], "turn": turn[rows], "counts": counts})
+    stats.add_time("refine", time.perf_counter() - t0)
+    return out
+
+
+def _refined_places(package: dict[str, np.ndarray], held: dict[str, Any], plan: TilePlan,
+                    rank: int) -> DetectionPlaces:
+    """A rank's detections' places under the refined poses rank 0 sent (tiled_refine.
+    shifted_places over its GPS places, as one process rebuilds them); a row rank 0 does
+    not have keeps its GPS pose."""
+    from geograph_cli.mapping.tiled_refine import shifted_places
+
+    local: DetectionTable = held["local"]
+    known, at, _ = _pair_rows(package["counts"], plan.images_of(rank), local)
+    shift, turn = np.zeros((len(local), 2)), np.zeros(len(local))
+    shift[known] = package["shift"].reshape(-1, 2)[at[known]]
+    turn[known] = package["turn"][at[known]]
+    return shifted_places(held["places"], shift, turn)
 
 
 def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], images: Any,
@@ -603,16 +708,9 @@ def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], ima
                      if plan.rank_of_cell(tile.col, tile.row) == rank], dtype=np.int64)
     if not len(mine):
         return []
-    wanted = plan.images_of(rank)
-    # Pair rank 0's rows with this rank's: the k-th detection of an image on both sides.
-    start = np.r_[0, np.cumsum(package["counts"])]
-    at = np.searchsorted(wanted, local.image)
-    first = np.searchsorted(local.image, local.image, side="left")
-    k = np.arange(len(local)) - first
-    known = (at < len(wanted)) & (wanted[np.minimum(at, len(wanted) - 1)] == local.image)
-    known &= k < package["counts"][np.minimum(at, len(wanted) - 1)]
+    known, at, first = _pair_rows(package["counts"], plan.images_of(rank), local)
     labels = np.full(len(local), -1, dtype=np.int64)
-    labels[known] = package["labels"][start[at[known]] + k[known]]
+    labels[known] = package["labels"][at[known]]
     results = refine_tiles(tiles, margin, labels, package["pos"].reshape(-1, 2), local,
                            held["places"], images, cam_pos, refine_options(options),
                            which=mine)
@@ -649,11 +747,14 @@ def _decode_results(results: list[dict[str, Any]], table: DetectionTable, n_imag
     return out
 
 
-def _resolve(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any, ok: np.ndarray,
-             failed: dict[int, str], stats: MapStats, progress: MapProgress, plan: TilePlan
+def _resolve(gathered: list[tuple[str | None, Any]], main: dict[str, Any], setup: Any,
+             frame: Any, ok: np.ndarray, failed: dict[int, str], stats: MapStats,
+             progress: MapProgress, plan: TilePlan, last: bool
              ) -> tuple[dict[str, Any], list[dict[str, np.ndarray]]]:
-    """Rank 0: the ranks' detections and tile objects -> the map's labels and fused
-    objects (overlaps resolved once), and each rank's labels for refinement."""
+    """Rank 0, each round: the ranks' tile objects -> the map's labels and fused objects
+    (overlaps resolved once), and each rank's labels for refinement. The ranks' rows and
+    places come with the first round and are kept in main; the run's counts are taken
+    in the last round (only its association counts capped windows, as in one process)."""
     from geograph_cli.mapping.associate import map_cameras, window_options
     from geograph_cli.mapping.global_association import (
         active_tiles,
@@ -665,13 +766,17 @@ def _resolve(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any, ok:
     t1 = time.perf_counter()
     options, images, inputs = setup.options, setup.images, setup.inputs
     payloads = [value["payload"] for _, value in gathered]
-    rows = {c: np.concatenate([p["rows"][c] for p in payloads]) for c in SENT_COLUMNS}
-    order = np.argsort(rows["image"], kind="stable")  # each image comes from one rank
-    table = DetectionTable(*(rows[c][order] for c in SENT_COLUMNS),
-                           np.zeros((len(order), 0), np.float16))
-    places = DetectionPlaces(np.concatenate([p["pos"] for p in payloads]).reshape(-1, 2)[order],
-                             np.concatenate([p["cam"] for p in payloads]).reshape(-1, 2)[order],
-                             np.concatenate([p["bearing"] for p in payloads])[order])
+    if "table" not in main:
+        rows = {c: np.concatenate([p["rows"][c] for p in payloads]) for c in SENT_COLUMNS}
+        order = np.argsort(rows["image"], kind="stable")  # each image comes from one rank
+        main["table"] = DetectionTable(*(rows[c][order] for c in SENT_COLUMNS),
+                                       np.zeros((len(order), 0), np.float16))
+        main["places"] = DetectionPlaces(
+            np.concatenate([p["pos"] for p in payloads]).reshape(-1, 2)[order],
+            np.concatenate([p["cam"] for p in payloads]).reshape(-1, 2)[order],
+            np.concatenate([p["bearing"] for p in payloads])[order])
+        main["nested"] = sum(p["nested"] for p in payloads)
+    table, places = main["table"], main["places"]
     first = np.searchsorted(table.image, np.arange(len(images)), side="left")
     count = np.bincount(table.image, minlength=len(images))
 
@@ -688,18 +793,24 @@ def _resolve(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any, ok:
             groups = np.split(np.where(bad, -1, members), np.cumsum(sizes)[:-1]) \
                 if len(sizes) else []
             per_tile[t] = [g[g >= 0] for g in groups if (g >= 0).any()]
-    if lost:
+    if lost and last:
         progress.issue(f"{lost} detection(s) of overlap images differed between ranks and "
                        "were left out of their objects")
     objects = claim_detections(per_tile, len(table))
     labels = labels_from_objects(objects, len(table))
     fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
                          table.label, table.image)
+    packages = [_rank_labels(table, labels, fused, plan.images_of(r))
+                for r in range(plan.world_size)]
+    merged = {"labels": labels, "fused": fused, "table": table, "places": places}
+    if not last:
+        stats.add_time("merge", time.perf_counter() - t1)
+        return merged, packages
 
     for reason in failed.values():
         stats.skipped[reason] += 1
     stats.mapped_images = int(ok.sum())
-    stats.nested_duplicates = sum(p["nested"] for p in payloads)
+    stats.nested_duplicates = main["nested"]
     stats.detections = len(table)
     scenes_ok = [[i for i in s if ok[i]] for s in inputs.scenes]
     stats.scenes = sum(1 for s in scenes_ok if s)
@@ -712,10 +823,7 @@ def _resolve(gathered: list[tuple[str | None, Any]], setup: Any, frame: Any, ok:
     if stats.capped:
         progress.issue(f"{stats.capped} association window(s) held more than --max-nodes "
                        f"({options.max_nodes}) detections: the nearest cameras were kept")
-    packages = [_rank_labels(table, labels, fused, plan.images_of(r))
-                for r in range(plan.world_size)]
-    merged = {"labels": labels, "fused": fused, "table": table, "places": places,
-              "scenes_ok": scenes_ok, "seconds": time.perf_counter() - t1}
+    merged.update(scenes_ok=scenes_ok, seconds=time.perf_counter() - t1)
     return merged, packages
 
 

@@ -24,8 +24,8 @@ OBJECT_SCORES = ("evidence", "detections")
 # model's own threshold is for; 0.25 was best of 0.15-0.5 at 2 and 4 m on four fresh
 # synthetic cities (README, Results, "Association rounds").
 WINDOW_EDGE_THRESHOLD = 0.25
-# Association rounds of a one-process windows map (the second scores geometry on the
-# cameras refined after the first); a torchrun map runs one.
+# Association rounds of a windows map, one process or torchrun (the second scores
+# geometry on the cameras refined after the first).
 DEFAULT_ASSOCIATION_ROUNDS = 2
 
 
@@ -57,8 +57,8 @@ class MapOptions:
     edge_aggregate 'mean' | 'max', one global clustering, tile by tile when tile_size_m > 0
     with tile_margin_m of overlap, None: 2 * window radius + 40 m; association_rounds
     rounds, each after the first scoring geometry on the cameras the previous round's
-    refinement moved, the GNN's scores reused; None: DEFAULT_ASSOCIATION_ROUNDS in one
-    process, 1 under torchrun) or 'scenes' (each scene
+    refinement moved, the GNN's scores reused; None: DEFAULT_ASSOCIATION_ROUNDS, in one
+    process and under torchrun) or 'scenes' (each scene
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
     min_views images are dropped. object_score: 'evidence' (detection scores x views seen
@@ -129,9 +129,9 @@ class MapOptions:
             cluster=config.cluster if self.cluster is None else self.cluster)
 
     def rounds(self) -> int:
-        """How many association rounds a one-process map runs: 1 for scenes, without
-        refinement (which the later rounds need) and with edges 'gnn' (no geometry to
-        rescore)."""
+        """How many association rounds a map runs (one process or torchrun): 1 for
+        scenes, without refinement (which the later rounds need) and with edges 'gnn' (no
+        geometry to rescore)."""
         if self.association != "windows" or not self.refine or self.edges == "gnn":
             return 1
         return (DEFAULT_ASSOCIATION_ROUNDS if self.association_rounds is None

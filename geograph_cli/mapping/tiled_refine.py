@@ -181,21 +181,40 @@ def assemble_tiles(results: list[TileRefinement], obj_pos: np.ndarray,
     """The map's RefinedMap from every tile's TileRefinement (rows, objects and images
     index the map's detections (N,), objects (K,) and images (n_images,)); anything no
     tile gave keeps its unrefined value (GPS pose, fused position, inf uncertainty)."""
-    n = len(places.bearing_deg)
     cam_shift, cam_turn = np.zeros((n_images, 2)), np.zeros(n_images)
-    det_shift, det_turn = np.zeros((n, 2)), np.zeros(n)
-    outlier = np.zeros(n, dtype=bool)
+    det_shift, det_turn, outlier = detection_shifts(results, len(places.bearing_deg))
     obj, unc = obj_pos.copy(), np.full(len(obj_pos), np.inf)
     for r in results:
         cam_shift[r.cameras], cam_turn[r.cameras] = r.camera_shift_m, r.heading_shift_deg
+        obj[r.objects], unc[r.objects] = r.obj_pos, r.uncertainty_m
+    new = shifted_places(places, det_shift, det_turn)
+    moved = int(np.sum(np.hypot(cam_shift[:, 0], cam_shift[:, 1]) > 4.0 * sigma_gps_m))
+    return RefinedMap(new.cam, new.bearing_deg, new.pos, outlier, obj, unc, cam_shift,
+                      cam_turn, moved, None)
+
+
+def detection_shifts(results: list[TileRefinement], n: int
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per detection of the map (n rows): the shift (n, 2) m and turn (n,) deg of its
+    camera's pose in the tile that gives its place, and its outlier flag (n,); zero and
+    False where no tile gives it."""
+    det_shift, det_turn = np.zeros((n, 2)), np.zeros(n)
+    outlier = np.zeros(n, dtype=bool)
+    for r in results:
         det_shift[r.rows], det_turn[r.rows] = r.det_shift_m, r.det_turn_deg
         outlier[r.rows] = r.outlier
-        obj[r.objects], unc[r.objects] = r.obj_pos, r.uncertainty_m
-    det_cam = places.cam + det_shift
-    det_pos = _rotate_about(places.pos + det_shift, det_cam, det_turn)
-    moved = int(np.sum(np.hypot(cam_shift[:, 0], cam_shift[:, 1]) > 4.0 * sigma_gps_m))
-    return RefinedMap(det_cam, places.bearing_deg + det_turn, det_pos, outlier, obj, unc,
-                      cam_shift, cam_turn, moved, None)
+    return det_shift, det_turn, outlier
+
+
+def shifted_places(places: DetectionPlaces, det_shift_m: np.ndarray, det_turn_deg: np.ndarray
+                   ) -> DetectionPlaces:
+    """The detections' places (N rows) under their cameras' refined poses: the camera
+    moved by det_shift_m (N, 2) m, the per-view position moved with it and turned by
+    det_turn_deg (N,) clockwise about it, the bearing turned as well. One process and the
+    torchrun ranks both rebuild the refined places with this."""
+    det_cam = places.cam + det_shift_m
+    det_pos = _rotate_about(places.pos + det_shift_m, det_cam, det_turn_deg)
+    return DetectionPlaces(det_pos, det_cam, places.bearing_deg + det_turn_deg)
 
 
 def refine_tiles(tiles: list[Tile], margin_m: float, labels: np.ndarray, obj_pos: np.ndarray,

@@ -143,8 +143,8 @@ def map_command(
         help="How a pair's scores from several windows combine."),
     association_rounds: int = typer.Option(
         None, "--association-rounds",
-        help="Windows: associate again on the cameras refined after each round (default 2; "
-             "1 under torchrun, the only value built there)."),
+        help="Windows: associate again on the cameras refined after each round (default "
+             "2, also under torchrun)."),
     tile_size: float = typer.Option(
         0.0, "--tile-size", help="Associate tile by tile, squares of this side in metres "
                                  "(0: the map in one piece)."),
