@@ -271,7 +271,8 @@ def test_with_tiles_the_map_is_refined_tile_by_tile(noisy_street, tmp_path) -> N
 
 def test_ranks_refining_their_tiles_give_the_one_process_refinement(city) -> None:
     """Two ranks, in one process: rank 0's labels out, each rank's tiles over its own rows
-    (cores + margins), the results back (pickled, as gloo carries them), assembled."""
+    (cores + margins), the results back (pickled, as gloo carries them), assembled; then
+    each rank's refined places for the next association round."""
     import pickle
     from types import SimpleNamespace
 
@@ -315,4 +316,24 @@ def test_ranks_refining_their_tiles_give_the_one_process_refinement(city) -> Non
     for name in ("camera_shift_m", "heading_shift_deg", "obj_pos", "det_pos", "det_cam",
                  "outlier"):
         np.testing.assert_array_equal(getattr(ranked, name), getattr(one, name), name)
+
+    # Between association rounds: rank 0 sends each rank its rows' refined poses, the rank
+    # rebuilds its places; they equal the one-process refined places of those rows.
+    from geograph_cli.mapping.distributed import _refined_places, _round_shifts
+    from geograph_cli.mapping.options import MapStats
+
+    merged = {"table": table, "fused": fused}
+    shifts = pickle.loads(pickle.dumps(_round_shifts(merged, gathered, plan, MapStats())))
+    for rank in range(2):
+        rows = np.flatnonzero(np.isin(table.image, plan.images_of(rank)))
+        held = {"local": table.take(rows),
+                "places": DetectionPlaces(places.pos[rows], places.cam[rows],
+                                          places.bearing_deg[rows])}
+        assert shifts[rank]["shift"].nbytes + shifts[rank]["turn"].nbytes == 24 * len(rows)
+        seen = _refined_places(shifts[rank], held, plan, rank)
+        np.testing.assert_array_equal(seen.pos, one.det_pos[rows])
+        np.testing.assert_array_equal(seen.cam, one.det_cam[rows])
+        np.testing.assert_array_equal(seen.bearing_deg, one.det_bearing_deg[rows])
+    empty = {"table": table, "fused": SimpleNamespace(east=np.zeros(0), north=np.zeros(0))}
+    assert _round_shifts(empty, gathered, plan, MapStats()) is None  # no object: places stay
 
