@@ -100,6 +100,8 @@ def main() -> None:
     parser.add_argument("--batch-size", type=int, default=4)
     parser.add_argument("--max-detections", type=int, default=20)
     parser.add_argument("--device", default="cpu")
+    parser.add_argument("--association-rounds", type=int, default=None,
+                        help="passed to map (default: the map's own, 2)")
     parser.add_argument("--repeats", type=int, default=2,
                         help="pairs of runs (1 process, then K), alternated")
     args = parser.parse_args()
@@ -120,6 +122,8 @@ def main() -> None:
                   "--overwrite"]
         if args.tile_margin is not None:
             common += ["--tile-margin", str(args.tile_margin)]
+        if args.association_rounds is not None:
+            common += ["--association-rounds", str(args.association_rounds)]
         env = {**os.environ, "OMP_NUM_THREADS": "1"}
         runs = []
         # Alternate the two, so that a machine shared with other jobs loads both alike.
@@ -132,7 +136,9 @@ def main() -> None:
                   f"processes {many[1]:.1f} s wall / {many[2]:.1f} s CPU; {uptime()}")
         gap = same_objects(root / "one.gpkg", root / "many.gpkg")
     print(f"load after:  {uptime()}")
-    print(f"\n{args.images} panoramas, tiles {args.tile_size:g} m, {os.cpu_count()} cores")
+    rounds = "default" if args.association_rounds is None else args.association_rounds
+    print(f"\n{args.images} panoramas, tiles {args.tile_size:g} m, association rounds "
+          f"{rounds}, {os.cpu_count()} cores")
     print("| run | processes | wall s | CPU s | images/s | detect s (rank 0) | merge share |")
     print("|---|---|---|---|---|---|---|")
     ratios = []
@@ -159,7 +165,7 @@ def main() -> None:
         per = detect / images if images else float("nan")
         print(f"rank {r[0]}: {r[1]} tiles, {images} images read, {r[5]} detections, "
               f"sent {r[7]} KiB, got {r[8]} KiB of labels, detect {detect:.1f} s "
-              f"({per * 1000:.0f} ms per image), refine {r[12]} s")
+              f"({per * 1000:.0f} ms per image), associate {r[11]} s, refine {r[12]} s")
     print(f"largest object distance between the two maps: {gap:.4f} m")
 
 
