@@ -606,6 +606,7 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
                                        failure, error)
             # No object in the round: the places stay (as one process skips refinement).
             if mine_shift is not None:
+                report.label_bytes += len(pickle.dumps(mine_shift, protocol=4))
                 held["seen"] = _refined_places(mine_shift, held, tile_plan, rank)
 
     # 7. The map is written: each rank removes its store, then rank 0 the folder.
