@@ -137,17 +137,20 @@ def _launch(street: Path, out: Path, *extra: str) -> subprocess.CompletedProcess
                           timeout=300, env=_env())
 
 
-@pytest.fixture(scope="module")
-def one_process(street: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
-    """The map made by one process with the same tiles."""
+def _one_process_map(street: Path, out: Path, *extra: str) -> Path:
     from geograph_cli.cli.main import run
 
-    out = tmp_path_factory.mktemp("one") / "one.gpkg"
     with pytest.raises(SystemExit) as exit_info:
         run(["map", str(street), "--model", str(street.parent / "random.pt"), "--out",
-             str(out), *MAP_ARGS])
+             str(out), *MAP_ARGS, *extra])
     assert exit_info.value.code in (0, None)
     return out
+
+
+@pytest.fixture(scope="module")
+def one_process(street: Path, tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The map made by one process with the same tiles (the default rounds, 2)."""
+    return _one_process_map(street, tmp_path_factory.mktemp("one") / "one.gpkg")
 
 
 def _rank_rows(stdout: str) -> dict[int, list[str]]:
@@ -212,6 +215,18 @@ def test_two_processes_map_the_same_objects_as_one(street, one_process, tmp_path
         # Each rank got the labels of its tiles back and refined them (refine s shown).
         assert float(cells[8]) > 0 and re.fullmatch(r"\d+\.\d", cells[12])
     assert "time: exchange" in proc.stdout and "time: refine" in proc.stdout
+
+
+def test_two_processes_with_one_round_map_as_one_process_with_one(street, one_process,
+                                                                  tmp_path) -> None:
+    one = _one_process_map(street, tmp_path / "one1.gpkg", "--association-rounds", "1")
+    proc = _launch(street, tmp_path / "two1.gpkg", "--association-rounds", "1")
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    _same_map(one, tmp_path / "two1.gpkg")
+    # The second round changes this street's map (17 objects with one round, 15 with
+    # two), so the default-rounds test above checks what round 2 does on the ranks.
+    assert len(gpd.read_file(one, layer="objects")) != len(
+        gpd.read_file(one_process, layer="objects"))
 
 
 def test_a_killed_rank_is_completed_by_resume(street, one_process, tmp_path) -> None:
