@@ -55,7 +55,8 @@ def test_meta_table_records_version_model_options_and_command(mapped: Path, city
     assert json.loads(meta["classes"]) == ["tree"]
     options = json.loads(meta["options"])
     assert options["score_thr"] == 0.005 and options["min_views"] == 2
-    assert options["edge_thr"] is not None  # resolved to the model's
+    assert options["edge_thr"] == 0.25  # resolved: the window threshold
+    assert options["association_rounds"] == 2  # the rounds that ran
     assert meta["source"] == str(city.resolve())
     assert meta["created"][:2] == "20" and "T" in meta["created"]
     assert meta["command_line"].startswith("geograph map ")  # as given, not pytest's argv

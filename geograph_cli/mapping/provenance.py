@@ -39,6 +39,7 @@ def map_provenance(src: Path, model_path: Path, options: MapOptions, classes: li
     options.command_line, else this process's arguments."""
     settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v)
                                 for k, v in asdict(options).items() if k != "command_line"}
+    settings["association_rounds"] = options.rounds()  # the rounds that ran, not None
     command = options.command_line or " ".join(shlex.quote(a) for a in sys.argv)
     return {
         "format_version": MAP_FORMAT_VERSION,
