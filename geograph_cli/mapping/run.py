@@ -153,7 +153,9 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     for message in store.take_dropped():
         issue(message)
     stats.add_time("associate", t1 - t0)
-    progress.end("associate", f"{len(table)} detection(s) -> {len(fused.east)} object(s)")
+    rounds = options.rounds()
+    progress.end("associate", f"{len(table)} detection(s) -> {len(fused.east)} object(s)"
+                              + (f" in {rounds} rounds" if rounds > 1 else ""))
     if stats.capped:
         issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
               f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
