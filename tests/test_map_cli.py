@@ -236,3 +236,10 @@ def test_bad_options_exit_2_with_one_line(cli, city, tmp_path, args, message) ->
 def test_missing_source_exits_2(cli, city, tmp_path) -> None:
     res = cli("map", tmp_path / "nowhere", "--model", _model(city), "--out", tmp_path / "m.gpkg")
     assert res.code == 2 and "nowhere" in res.stderr
+
+
+def test_rounds_that_cannot_run_are_said(cli, city, tmp_path) -> None:
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "m.gpkg",
+              "--association-rounds", "3", "--edges", "gnn", *LOW)
+    assert res.code == 0, res.stderr
+    assert "--association-rounds 3: one round runs with --edges gnn" in res.stderr
