@@ -74,14 +74,13 @@ def map_split(path: Path) -> str | None:
 
     from geograph_cli.export.vector import read_meta
 
-    options = read_meta(path).get("options")
-    if options is None:
-        return None
     try:
-        split = json.loads(options).get("split", "")
-    except (ValueError, AttributeError):
+        settings = json.loads(read_meta(path).get("options", "null"))
+    except ValueError:
         return None
-    return "all" if split is None else str(split) if split != "" else None
+    if not isinstance(settings, dict) or settings.get("split", "") == "":
+        return None
+    return "all" if settings["split"] is None else str(settings["split"])
 
 
 def truth_objects(dataset: PreparedDataset, split: str | None,

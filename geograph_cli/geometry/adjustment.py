@@ -194,6 +194,11 @@ def _robust(kind: str, n_robust: int):
     return loss
 
 
+def _robust_cost(loss: Callable, r: np.ndarray, f_scale: float) -> float:
+    """0.5 * f_scale^2 * sum(rho((r / f_scale)^2)): least_squares' cost of residuals r."""
+    return 0.5 * f_scale**2 * float(np.sum(loss((r / f_scale) ** 2)[0]))
+
+
 # Levenberg damping tried in turn until the reduced camera matrix factors as SPD.
 SCHUR_DAMPING = (0.0, 1e-10, 1e-8, 1e-6, 1e-4, 1e-2)
 
@@ -400,7 +405,7 @@ class _Block:
         nc = 3 * self.n_cam
 
         def cost_of(r: np.ndarray) -> float:
-            return 0.5 * f_scale**2 * float(np.sum(loss((r / f_scale) ** 2)[0]))
+            return _robust_cost(loss, r, f_scale)
 
         r = self.residuals(x)
         cost, lam, nfev = cost_of(r), 1e-4, 1
@@ -475,7 +480,7 @@ class _Block:
                 if not (settings.warm_start and nfev):
                     raise
                 # The Gauss-Newton passes already converged to ftol; keep their x.
-                cost = 0.5 * f_scale**2 * float(np.sum(loss((r0 / f_scale) ** 2)[0]))
+                cost = _robust_cost(loss, r0, f_scale)
                 break
             # Start at w = 1 (x = x_ref + M (w - 1) = x): trf's first trust radius is
             # |w0| = sqrt(n) whitened units, the right order (w0 = 0 would give 1).

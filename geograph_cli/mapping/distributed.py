@@ -127,7 +127,7 @@ def plan_tiles(cam_pos: np.ndarray, tile_size_m: float, margin_m: float,
     rank_of_tile = balance_tiles([len(t.cameras) for t in tiles], world_size)
     owner = np.full(len(cam_pos), -1, dtype=np.int64)
     for tile, rank in zip(tiles, rank_of_tile, strict=True):
-        owner[tile.cameras[tile.holds(np.asarray(cam_pos)[tile.cameras])]] = rank
+        owner[tile.core_cameras(cam_pos)] = rank
     return TilePlan(tiles, rank_of_tile, owner, world_size)
 
 

@@ -128,11 +128,22 @@ class MapOptions:
             self, edge_thr=default_thr if self.edge_thr is None else self.edge_thr,
             cluster=config.cluster if self.cluster is None else self.cluster)
 
+    def one_round_reason(self) -> str | None:
+        """Why only one association round can run (the setting, in words), or None: the
+        later rounds rescore geometry on refined cameras, which needs windows, refinement
+        and geometry in the edges."""
+        if self.association != "windows":
+            return "scenes association"
+        if not self.refine:
+            return "--no-refine"
+        if self.edges == "gnn":
+            return "--edges gnn"
+        return None
+
     def rounds(self) -> int:
-        """How many association rounds a map runs (one process or torchrun): 1 for
-        scenes, without refinement (which the later rounds need) and with edges 'gnn' (no
-        geometry to rescore)."""
-        if self.association != "windows" or not self.refine or self.edges == "gnn":
+        """How many association rounds a map runs (one process or torchrun): 1 where
+        one_round_reason says why, else association_rounds (None: the default)."""
+        if self.one_round_reason() is not None:
             return 1
         return (DEFAULT_ASSOCIATION_ROUNDS if self.association_rounds is None
                 else self.association_rounds)

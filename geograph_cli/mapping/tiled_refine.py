@@ -74,7 +74,7 @@ def camera_tiles(tiles: list[Tile], cam_pos: np.ndarray) -> np.ndarray:
     for a camera in no tile (one that could not be read)."""
     out = np.full(len(cam_pos), -1, dtype=np.int64)
     for t, tile in enumerate(tiles):
-        out[tile.cameras[tile.holds(cam_pos[tile.cameras])]] = t
+        out[tile.core_cameras(cam_pos)] = t
     return out
 
 
@@ -108,13 +108,6 @@ def _lookup(keys: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray
     return keys[np.minimum(at, len(keys) - 1)] == query, at
 
 
-def _zone(tile: Tile, pos: np.ndarray, margin_m: float) -> np.ndarray:
-    """(K,) bool: positions (K, 2) in the tile's core + margin."""
-    xmin, ymin, xmax, ymax = tile.bounds
-    return ((pos[:, 0] >= xmin - margin_m) & (pos[:, 0] < xmax + margin_m)
-            & (pos[:, 1] >= ymin - margin_m) & (pos[:, 1] < ymax + margin_m))
-
-
 def refine_tile(t: int, tiles: list[Tile], margin_m: float, labels: np.ndarray,
                 obj_pos: np.ndarray, obj_owner: np.ndarray, det_tile: np.ndarray,
                 table: DetectionTable, places: DetectionPlaces, images: MapImages,
@@ -129,7 +122,7 @@ def refine_tile(t: int, tiles: list[Tile], margin_m: float, labels: np.ndarray,
     tile = tiles[t]
     in_tile = np.zeros(len(images), dtype=bool)
     in_tile[tile.cameras] = True
-    zone = np.r_[_zone(tile, obj_pos, margin_m) | (obj_owner == t), False]
+    zone = np.r_[tile.holds(obj_pos, margin_m) | (obj_owner == t), False]
     sub_rows = np.flatnonzero(zone[labels] & in_tile[table.image])  # labels -1: the False
     cams, cam_local = np.unique(table.image[sub_rows], return_inverse=True)
     objs, obj_local = np.unique(labels[sub_rows], return_inverse=True)
@@ -163,7 +156,7 @@ def refine_tile(t: int, tiles: list[Tile], margin_m: float, labels: np.ndarray,
     found, at = _lookup(objs, owned)
     own_pos, own_unc = obj_pos[owned].copy(), np.full(len(owned), np.inf)
     own_pos[found], own_unc[found] = solved_pos[at[found]], solved_unc[at[found]]
-    core = tile.cameras[tile.holds(cam_pos[tile.cameras])]
+    core = tile.core_cameras(cam_pos)
     core_shift, core_turn = pose_of(core)
     rows = np.flatnonzero(det_tile == t)
     det_shift, det_turn = pose_of(table.image[rows])

@@ -24,12 +24,23 @@ class Tile:
     bounds: tuple[float, float, float, float]  # xmin, ymin, xmax, ymax of the core
     cameras: np.ndarray  # (c,) camera indices inside core + margin
 
-    def holds(self, pos: np.ndarray) -> np.ndarray:
-        """(K,) bool: positions (K, 2) inside the core."""
-        xmin, ymin, xmax, ymax = self.bounds
-        pos = np.asarray(pos).reshape(-1, 2)
-        return ((pos[:, 0] >= xmin) & (pos[:, 0] < xmax)
-                & (pos[:, 1] >= ymin) & (pos[:, 1] < ymax))
+    def holds(self, pos: np.ndarray, margin_m: float = 0.0) -> np.ndarray:
+        """(K,) bool: positions (K, 2) inside the core (grown by margin_m on every side:
+        the core + margin)."""
+        return _in_bounds(np.asarray(pos).reshape(-1, 2), self.bounds, margin_m)
+
+    def core_cameras(self, cam_pos: np.ndarray) -> np.ndarray:
+        """(c,) the tile's cameras whose positions (cam_pos (M, 2) m, all cameras) lie in
+        its core: every camera is in one tile's core."""
+        return self.cameras[self.holds(np.asarray(cam_pos)[self.cameras])]
+
+
+def _in_bounds(pos: np.ndarray, bounds: tuple[float, float, float, float],
+               margin_m: float) -> np.ndarray:
+    """(K,) bool: positions (K, 2) in the half-open box bounds grown by margin_m."""
+    xmin, ymin, xmax, ymax = bounds
+    return ((pos[:, 0] >= xmin - margin_m) & (pos[:, 0] < xmax + margin_m)
+            & (pos[:, 1] >= ymin - margin_m) & (pos[:, 1] < ymax + margin_m))
 
 
 def make_tiles(cam_pos: np.ndarray, size_m: float | None, margin_m: float) -> list[Tile]:
@@ -52,9 +63,9 @@ def make_tiles(cam_pos: np.ndarray, size_m: float | None, margin_m: float) -> li
     for col, row in sorted({(int(c), int(r)) for c, r in cell}):
         xmin, ymin = col * size_m, row * size_m
         xmax, ymax = xmin + size_m, ymin + size_m
-        inside = ((cam_pos[:, 0] >= xmin - margin_m) & (cam_pos[:, 0] < xmax + margin_m)
-                  & (cam_pos[:, 1] >= ymin - margin_m) & (cam_pos[:, 1] < ymax + margin_m))
-        tiles.append(Tile(col, row, (xmin, ymin, xmax, ymax), np.flatnonzero(inside)))
+        bounds = (xmin, ymin, xmax, ymax)
+        tiles.append(Tile(col, row, bounds,
+                          np.flatnonzero(_in_bounds(cam_pos, bounds, margin_m))))
     return tiles
 
 

@@ -227,10 +227,9 @@ def map_command(
         association_rounds=association_rounds, gps_sigma_m=gps_sigma,
         heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
         command_line=command_line())
-    if association_rounds is not None and association_rounds > options.rounds():
-        why = ("scenes association" if options.association != "windows" else
-               "--no-refine" if not options.refine else "--edges gnn")
-        info(f"--association-rounds {association_rounds}: one round runs with {why} "
+    why_one = options.one_round_reason()
+    if association_rounds is not None and association_rounds > 1 and why_one is not None:
+        info(f"--association-rounds {association_rounds}: one round runs with {why_one} "
              "(later rounds rescore geometry on refined cameras)")
     warnings = _Warnings()
     stages = Stages()
