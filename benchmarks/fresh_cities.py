@@ -5,7 +5,8 @@ set of cities made by ``geograph synth`` with other seeds and settings than the 
 city (the reference model learnt on seed 13's). Each city is made and prepared once under
 --work (with the CLI, as a user would), detected once (cached), then mapped per variant
 from the same detections (map_sweep.py) and scored like ``geograph eval --haversine`` over
-all its images. Not a test; run:
+all its images. Means are printed over the first six cities (the set of sessions 5 and
+before) and over all eleven. Not a test; run:
 
     python benchmarks/fresh_cities.py --work /tmp/fresh \\
         --variants '{"today": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
@@ -44,7 +45,20 @@ CITIES = {
                                     "--seed", "51", "--density", "1.3"],
     "s63 (gps 5, heading 5, held out)": ["--cameras", "64", "--seed", "63", "--gps-noise",
                                          "5", "--heading-noise", "5"],
+    # Made in session 6, after every default was set: other image sizes, densities, noise.
+    "c101 (2048x1024, held out)": ["--cameras", "48", "--width", "2048", "--height", "1024",
+                                   "--seed", "101"],
+    "c102 (density 2, held out)": ["--cameras", "48", "--width", "1024", "--height", "512",
+                                   "--seed", "102", "--density", "2.0"],
+    "c103 (gps 1, heading 1, held out)": ["--cameras", "48", "--width", "1024", "--height",
+                                          "512", "--seed", "103", "--gps-noise", "1",
+                                          "--heading-noise", "1"],
+    "c104 (800x400, 32 cameras, held out)": ["--cameras", "32", "--width", "800", "--height",
+                                             "400", "--seed", "104", "--max-range", "30"],
+    "c105 (density 0.5, held out)": ["--cameras", "48", "--width", "1664", "--height", "832",
+                                     "--seed", "105", "--density", "0.5"],
 }
+
 
 
 def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
@@ -90,9 +104,11 @@ def main() -> None:
                   f"{by[2.0].precision:.2f}/{by[2.0].recall:.2f}/{by[2.0].f1:.2f} | "
                   f"{by[4.0].precision:.2f}/{by[4.0].recall:.2f}/{by[4.0].f1:.2f} | "
                   f"{by[4.0].average_precision:.2f} | {m.error.mean_m:.2f} |", flush=True)
-        mean = np.mean(rows, axis=0)
-        print(f"| **{vname}** | mean of {len(rows)} | {mean[0]:.2f} | F1 {mean[1]:.3f} | "
-              f"F1 {mean[2]:.3f} | {mean[3]:.2f} | {mean[4]:.2f} |", flush=True)
+        # The first six were the whole set until session 6: their mean stays comparable.
+        for label, part in (("first 6", rows[:6]), (f"all {len(rows)}", rows)):
+            mean = np.mean(part, axis=0)
+            print(f"| **{vname}** | mean of {label} | {mean[0]:.2f} | F1 {mean[1]:.3f} | "
+                  f"F1 {mean[2]:.3f} | {mean[3]:.2f} | {mean[4]:.2f} |", flush=True)
 
 
 if __name__ == "__main__":

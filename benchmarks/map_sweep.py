@@ -54,18 +54,29 @@ def detect_once(model: Path, data: Path, split: str | None, cache: Path | None,
     return loaded, inputs, images, chunks
 
 
-def map_variant(loaded, inputs, images, chunks, fields: dict):  # noqa: ANN001, ANN201
-    """The objects layer (GeoDataFrame) of the map made from cached detections with
-    MapOptions(**fields)."""
+def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, ANN201
+               scorer_for=None):  # noqa: ANN001
+    """The MapResult of the map made from cached detections with MapOptions(**fields).
+
+    scorer_for(table, frame) -> EdgeScorer replaces the model's edge scorer (None: the
+    model's GNN), as ``run_map`` allows."""
     net, cfg = loaded.model, loaded.config
+    if scorer_for is None:
+        def scorer_for(table, frame):  # noqa: ANN001, ANN202
+            return ModelEdgeScorer(net, images, table, frame)
     with tempfile.TemporaryDirectory() as tmp:
         store = PartialStore(Path(tmp) / "partial")
         store.open({"sweep": 1}, False)
-        result = run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
-                         lambda table, frame: ModelEdgeScorer(net, images, table, frame),
-                         lambda table, frame: localise_detections(net, images, table, frame),
-                         store, MapOptions(**fields).for_model(cfg), cfg.detector.fpn_channels)
-    return map_layers(result)["objects"]
+        return run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
+                       scorer_for,
+                       lambda table, frame: localise_detections(net, images, table, frame),
+                       store, MapOptions(**fields).for_model(cfg), cfg.detector.fpn_channels)
+
+
+def map_variant(loaded, inputs, images, chunks, fields: dict):  # noqa: ANN001, ANN201
+    """The objects layer (GeoDataFrame) of the map made from cached detections with
+    MapOptions(**fields)."""
+    return map_layers(map_result(loaded, inputs, images, chunks, fields))["objects"]
 
 
 def score_objects(objects, truth, model: Path):  # noqa: ANN001, ANN201
