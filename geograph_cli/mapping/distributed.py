@@ -27,7 +27,7 @@ Launched by ``torchrun --nnodes N --nproc-per-node K -m geograph_cli map ...`` (
    round before the last, rank 0 sends each rank (``scatter_object_list``) the refined
    pose of each detection of its images (camera shift and heading shift, 3 float64 per
    detection, in rank 0's rows' order with per-image counts), each rank rebuilds its
-   detections' places with tiled_refine.shifted_places (as assemble_tiles does in one
+   detections' places with DetectionPlaces.moved (as assemble_tiles does in one
    process) and associates its tiles again, geometry scored on those places and the
    GNN's window scores kept from round 1 (one CachedEdgeScorer per rank). The ranks send
    their rows once (round 1); later rounds send only their tiles' objects. Only the last
@@ -682,17 +682,16 @@ def _round_shifts(merged: dict[str, Any], results: list[Any], plan: TilePlan,
 
 def _refined_places(package: dict[str, np.ndarray], held: dict[str, Any], plan: TilePlan,
                     rank: int) -> DetectionPlaces:
-    """A rank's detections' places under the refined poses rank 0 sent (tiled_refine.
-    shifted_places over its GPS places, as one process rebuilds them); a row rank 0 does
-    not have keeps its GPS pose."""
-    from geograph_cli.mapping.tiled_refine import shifted_places
+    """A rank's detections' places under the refined poses rank 0 sent
+    (DetectionPlaces.moved over its GPS places, as one process rebuilds them); a row rank 0
+    does not have keeps its GPS pose."""
 
     local: DetectionTable = held["local"]
     known, at, _ = _pair_rows(package["counts"], plan.images_of(rank), local)
     shift, turn = np.zeros((len(local), 2)), np.zeros(len(local))
     shift[known] = package["shift"].reshape(-1, 2)[at[known]]
     turn[known] = package["turn"][at[known]]
-    return shifted_places(held["places"], shift, turn)
+    return held["places"].moved(shift, turn)
 
 
 def _refine_rank_tiles(package: dict[str, np.ndarray], held: dict[str, Any], images: Any,

@@ -27,6 +27,20 @@ class DetectionPlaces:
     cam: np.ndarray
     bearing_deg: np.ndarray
 
+    def moved(self, det_shift_m: np.ndarray, det_turn_deg: np.ndarray) -> DetectionPlaces:
+        """These places under moved cameras: each detection's camera shifted by
+        det_shift_m (N, 2) metres, its per-view position carried with it and turned
+        clockwise by det_turn_deg (N,) degrees about it (a bearing b becomes b + turn),
+        the bearing turned as well. Refinement, registration and the torchrun ranks all
+        rebuild places with this."""
+        cam = self.cam + det_shift_m
+        a = np.radians(det_turn_deg)
+        d = self.pos + det_shift_m - cam
+        east = d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a)
+        north = -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
+        return DetectionPlaces(cam + np.stack([east, north], axis=1).reshape(-1, 2), cam,
+                               self.bearing_deg + det_turn_deg)
+
 
 @torch.inference_mode()
 def localise_detections(model: GeoGraphModel, images: MapImages, table: DetectionTable,

@@ -68,17 +68,6 @@ class RefinedMap:
     solution: Refinement | None  # None: no shared object, nothing was solved
 
 
-def _rotate_about(points: np.ndarray, centres: np.ndarray, delta_deg: np.ndarray
-                  ) -> np.ndarray:
-    """Points (N, 2) turned clockwise by delta_deg (N,) about centres (N, 2)."""
-    a = np.radians(delta_deg)
-    d = points - centres
-    # Clockwise in (east, north): a bearing b becomes b + delta.
-    east = d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a)
-    north = -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
-    return centres + np.stack([east, north], axis=1)
-
-
 def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
                places: DetectionPlaces, images: MapImages, options: RefineOptions
                ) -> RefinedMap:
@@ -113,10 +102,9 @@ def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
         raise RefineError(f"the adjustment did not solve ({exc})") from None
     shift = sol.camera_shift_m
     turn = sol.heading_shift_deg
-    det_cam = places.cam + shift[table.image]
-    det_pos = _rotate_about(places.pos + shift[table.image], det_cam, turn[table.image])
+    moved = places.moved(shift[table.image], turn[table.image])
     outlier = np.zeros(len(labels), dtype=bool)
     outlier[rows] = sol.outlier
-    return RefinedMap(det_cam, places.bearing_deg + turn[table.image], det_pos, outlier,
+    return RefinedMap(moved.cam, moved.bearing_deg, moved.pos, outlier,
                       sol.object_positions, sol.uncertainty_m, shift, turn,
                       sol.n_moved_beyond_4sigma, sol)

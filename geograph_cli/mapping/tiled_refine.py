@@ -40,7 +40,6 @@ from geograph_cli.mapping.refine import (
     RefinedMap,
     RefineError,
     RefineOptions,
-    _rotate_about,
     refine_map,
 )
 from geograph_cli.mapping.tiles import Tile, owning_tile
@@ -180,7 +179,7 @@ def assemble_tiles(results: list[TileRefinement], obj_pos: np.ndarray,
     for r in results:
         cam_shift[r.cameras], cam_turn[r.cameras] = r.camera_shift_m, r.heading_shift_deg
         obj[r.objects], unc[r.objects] = r.obj_pos, r.uncertainty_m
-    new = shifted_places(places, det_shift, det_turn)
+    new = places.moved(det_shift, det_turn)
     moved = int(np.sum(np.hypot(cam_shift[:, 0], cam_shift[:, 1]) > 4.0 * sigma_gps_m))
     return RefinedMap(new.cam, new.bearing_deg, new.pos, outlier, obj, unc, cam_shift,
                       cam_turn, moved, None)
@@ -197,17 +196,6 @@ def detection_shifts(results: list[TileRefinement], n: int
         det_shift[r.rows], det_turn[r.rows] = r.det_shift_m, r.det_turn_deg
         outlier[r.rows] = r.outlier
     return det_shift, det_turn, outlier
-
-
-def shifted_places(places: DetectionPlaces, det_shift_m: np.ndarray, det_turn_deg: np.ndarray
-                   ) -> DetectionPlaces:
-    """The detections' places (N rows) under their cameras' refined poses: the camera
-    moved by det_shift_m (N, 2) m, the per-view position moved with it and turned by
-    det_turn_deg (N,) clockwise about it, the bearing turned as well. One process and the
-    torchrun ranks both rebuild the refined places with this."""
-    det_cam = places.cam + det_shift_m
-    det_pos = _rotate_about(places.pos + det_shift_m, det_cam, det_turn_deg)
-    return DetectionPlaces(det_pos, det_cam, places.bearing_deg + det_turn_deg)
 
 
 def refine_tiles(tiles: list[Tile], margin_m: float, labels: np.ndarray, obj_pos: np.ndarray,
