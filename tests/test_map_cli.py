@@ -12,6 +12,7 @@ import pytest
 import torch
 from map_fixtures import save_tiny_checkpoint, synth_data, tiny_model
 
+from geograph_cli.export.vector import read_meta
 from geograph_cli.mapping.store import partial_dir
 
 TINY_TRAIN = ["--image-size", "256x128", "--fpn-channels", "16", "--fpn-cells", "1",
@@ -243,3 +244,16 @@ def test_rounds_that_cannot_run_are_said(cli, city, tmp_path) -> None:
               "--association-rounds", "3", "--edges", "gnn", *LOW)
     assert res.code == 0, res.stderr
     assert "--association-rounds 3: one round runs with --edges gnn" in res.stderr
+
+
+def test_register_runs_and_says_what_it_did(cli, city, tmp_path) -> None:
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "m.gpkg",
+              "--register", "--gps-sigma", "3", "--heading-sigma", "3", *LOW)
+    assert res.code == 0, res.stderr
+    assert "camera(s) registered first" in res.stderr
+    meta = read_meta(tmp_path / "m.gpkg")
+    assert '"register": true' in " ".join(meta.values()), meta
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "g.gpkg",
+              "--register", "--edges", "gnn", *LOW)
+    assert res.code == 0, res.stderr
+    assert "--register: no effect with --edges gnn" in res.stderr

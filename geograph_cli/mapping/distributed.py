@@ -142,6 +142,9 @@ def check_distributed_options(options: MapOptions) -> None:
     if options.viz is not None:
         raise UsageError("--viz: scene pictures are not drawn under torchrun (rank 0 would "
                          "read every image); run without torchrun to draw them")
+    if options.register:
+        raise UsageError("--register: camera registration runs in one process only (not "
+                         "yet on the ranks of torchrun); run without torchrun, or drop it")
 
 
 # --- what a rank reports -------------------------------------------------------------------

@@ -34,7 +34,7 @@ RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
                    "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
                    "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
-                   "association_rounds")
+                   "association_rounds", "register")
 
 
 @dataclass(frozen=True)
@@ -98,6 +98,7 @@ class MapOptions:
     edges: str = "mean"
     nested_overlap: float = 0.6
     association_rounds: int | None = None
+    register: bool = False
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None
@@ -140,6 +141,15 @@ class MapOptions:
             return "--edges gnn"
         return None
 
+    def register_unused_reason(self) -> str | None:
+        """Why register would change nothing (the setting, in words), or None: it moves the
+        cameras that window association's geometry is scored on."""
+        if self.association != "windows":
+            return "scenes association"
+        if self.edges == "gnn":
+            return "--edges gnn"
+        return None
+
     def rounds(self) -> int:
         """How many association rounds a map runs (one process or torchrun): 1 where
         one_round_reason says why, else association_rounds (None: the default)."""
@@ -172,6 +182,8 @@ class MapStats:
     capped: int = 0
     refine_moved_beyond_4sigma: int = 0
     camera_shift_m: float = float("nan")
+    registered: int = 0  # cameras registered before association (MapOptions.register)
+    register_shift_m: float = float("nan")  # their mean move, metres
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
 
     def add_time(self, stage: str, seconds: float) -> None:

@@ -44,6 +44,7 @@ from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
 from geograph_cli.mapping.refine import RefineError, refine_map
+from geograph_cli.mapping.register import RegisterOptions, register_cameras
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
 from geograph_cli.mapping.tiled_refine import (
@@ -140,7 +141,7 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
         cameras = map_cameras(images, frame)
         cameras.usable = ok
         labels, fused = associate_in_rounds(gnn, cameras, table, places, images, frame,
-                                            store, options, capped)
+                                            store, options, capped, stats)
         t1 = time.perf_counter()
     else:
         scorer = combined_scorer(gnn, GeometryEdgeScorer(places.pos, places.cam, table.image),
@@ -154,8 +155,10 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
         issue(message)
     stats.add_time("associate", t1 - t0)
     rounds = options.rounds()
+    registered = (f", {stats.registered} camera(s) registered first (moved "
+                  f"{stats.register_shift_m:.2f} m on average)" if stats.registered else "")
     progress.end("associate", f"{len(table)} detection(s) -> {len(fused.east)} object(s)"
-                              + (f" in {rounds} rounds" if rounds > 1 else ""))
+                              + (f" in {rounds} rounds" if rounds > 1 else "") + registered)
     if stats.capped:
         issue(f"{stats.capped} association window(s) or scene(s) held more than --max-nodes "
               f"({options.max_nodes}) detections: the nearest cameras (or, alone, the "
@@ -167,21 +170,33 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
 def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTable,
                         places: DetectionPlaces, images: MapImages, frame: LocalFrame,
                         store: PartialStore, options: MapOptions,
-                        on_capped: Callable[[int], None] | None = None
+                        on_capped: Callable[[int], None] | None = None,
+                        stats: MapStats | None = None
                         ) -> tuple[np.ndarray, FusedObjects]:
     """Window association in options.rounds() rounds: labels (N,) and fused objects.
 
-    Round 1 scores geometry on the GPS poses. Each later round refines the cameras with the
-    previous round's objects and scores geometry on the refined per-view places, where two
-    views of one tree agree far better than under GPS noise; the GNN's window scores are
-    computed once (CachedEdgeScorer). Only the last round is stored (resume) and counts
-    capped windows; objects are always fused from the GPS places, since refinement
-    proper comes after association.
+    Round 1 scores geometry on the GPS poses, or with options.register on the cameras
+    registered on each other (mapping.register; stats counts them and their mean move).
+    Each later round refines the cameras with the previous round's objects and scores
+    geometry on the refined per-view places, where two views of one tree agree far better
+    than under GPS noise; the GNN's window scores are computed once (CachedEdgeScorer).
+    Only the last round is stored (resume) and counts capped windows; objects are always
+    fused from the GPS places, since refinement proper comes after association.
     """
     rounds = options.rounds()
     if rounds > 1 and options.edges != "geometry":
         gnn = CachedEdgeScorer(gnn, table.image)
     seen = places
+    if options.register and options.register_unused_reason() is None:
+        registration = register_cameras(places, table.image, table.label, len(images),
+                                        options.gps_sigma_m, options.heading_sigma_deg,
+                                        RegisterOptions(radius_m=options.window_radius_m),
+                                        cameras.usable)
+        seen = registration.places(places, table.image)
+        if stats is not None and registration.registered.any():
+            stats.registered = int(registration.registered.sum())
+            stats.register_shift_m = float(np.hypot(
+                *registration.shift_m[registration.registered].T).mean())
     for r in range(rounds):
         last = r == rounds - 1
         scorer = combined_scorer(gnn, GeometryEdgeScorer(seen.pos, seen.cam, table.image),

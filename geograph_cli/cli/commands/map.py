@@ -166,10 +166,16 @@ def map_command(
     refine: bool = typer.Option(
         True, "--refine/--no-refine",
         help="Adjust camera positions and headings jointly with the objects they see."),
-    gps_sigma: float = typer.Option(2.0, "--gps-sigma",
-                                    help="GPS error of a camera, metres per axis (refine)."),
-    heading_sigma: float = typer.Option(2.0, "--heading-sigma",
-                                        help="Compass error of a camera, degrees (refine)."),
+    register: bool = typer.Option(
+        False, "--register/--no-register",
+        help="Before association, move each camera to where its views best meet its "
+             "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). For GPS "
+             "errors of several metres: give them as --gps-sigma / --heading-sigma. "
+             "At 2 m it costs accuracy (README, Results)."),
+    gps_sigma: float = typer.Option(
+        2.0, "--gps-sigma", help="GPS error of a camera, metres per axis (refine, --register)."),
+    heading_sigma: float = typer.Option(
+        2.0, "--heading-sigma", help="Compass error of a camera, degrees (refine, --register)."),
     object_score: ObjectScore = typer.Option(
         "evidence", "--object-score",
         help="evidence: detection score x views seen / expected x ray agreement; "
@@ -224,13 +230,17 @@ def map_command(
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
-        association_rounds=association_rounds, gps_sigma_m=gps_sigma,
+        association_rounds=association_rounds, register=register, gps_sigma_m=gps_sigma,
         heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
         command_line=command_line())
     why_one = options.one_round_reason()
     if association_rounds is not None and association_rounds > 1 and why_one is not None:
         info(f"--association-rounds {association_rounds}: one round runs with {why_one} "
              "(later rounds rescore geometry on refined cameras)")
+    why_unused = options.register_unused_reason()
+    if register and why_unused is not None:
+        info(f"--register: no effect with {why_unused} (it moves the cameras that window "
+             "association scores geometry on)")
     warnings = _Warnings()
     stages = Stages()
 
@@ -278,5 +288,7 @@ def register(app: typer.Typer) -> None:
     app.command(
         "map", help=map_command.__doc__,
         epilog="Example: geograph map photos/ -o trees.gpkg  (the newest runs/*/best.pt; "
-               "--model runs/r1 to choose)",
+               "--model runs/r1 to choose)\n\n"
+               "GPS off by several metres: geograph map photos/ -o trees.gpkg --register "
+               "--gps-sigma 5 --heading-sigma 5",
     )(map_command)
