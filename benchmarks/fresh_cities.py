@@ -11,7 +11,8 @@ before) and over all eleven. Not a test; run:
     python benchmarks/fresh_cities.py --work /tmp/fresh \\
         --variants '{"today": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
 
-A variant is a JSON object of MapOptions fields.
+A variant is a JSON object of MapOptions fields. `--set noisy` maps four cities at GPS
+4-5 m / 4-5 degrees instead (for `--register`).
 """
 
 from __future__ import annotations
@@ -58,7 +59,18 @@ CITIES = {
     "c105 (density 0.5, held out)": ["--cameras", "48", "--width", "1664", "--height", "832",
                                      "--seed", "105", "--density", "0.5"],
 }
-
+# GPS and compass far off (4-5 m, 4-5 degrees), for --register: `--set noisy`.
+NOISY_CITIES = {
+    "g71 (gps 5, heading 5)": ["--cameras", "64", "--seed", "71", "--gps-noise", "5",
+                               "--heading-noise", "5"],
+    "g83 (gps 5, heading 5, 1024x512)": ["--cameras", "48", "--width", "1024", "--height",
+                                         "512", "--seed", "83", "--gps-noise", "5",
+                                         "--heading-noise", "5"],
+    "g95 (gps 4, heading 4, 1024x512)": ["--cameras", "48", "--width", "1024", "--height",
+                                         "512", "--seed", "95", "--gps-noise", "4",
+                                         "--heading-noise", "4"],
+    "s63 (gps 5, heading 5)": CITIES["s63 (gps 5, heading 5, held out)"],
+}
 
 
 def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
@@ -80,12 +92,14 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=REFERENCE_MODEL)
     ap.add_argument("--variants", required=True, help="JSON: name -> MapOptions fields")
     ap.add_argument("--threads", type=int, default=2)
+    ap.add_argument("--set", choices=("fresh", "noisy"), default="fresh",
+                    help="fresh: the eleven cities; noisy: four at GPS 4-5 m")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
     variants = json.loads(args.variants)
     cities = []
-    for name, synth_args in CITIES.items():
+    for name, synth_args in (CITIES if args.set == "fresh" else NOISY_CITIES).items():
         data = prepared_city(args.work, name, synth_args)
         cache = args.work / f"{name.split()[0]}_detections.pkl"
         cities.append((name, detect_once(args.model, data, None, cache),
@@ -105,7 +119,8 @@ def main() -> None:
                   f"{by[4.0].precision:.2f}/{by[4.0].recall:.2f}/{by[4.0].f1:.2f} | "
                   f"{by[4.0].average_precision:.2f} | {m.error.mean_m:.2f} |", flush=True)
         # The first six were the whole set until session 6: their mean stays comparable.
-        for label, part in (("first 6", rows[:6]), (f"all {len(rows)}", rows)):
+        parts = [("first 6", rows[:6])] if args.set == "fresh" else []
+        for label, part in (*parts, (f"all {len(rows)}", rows)):
             mean = np.mean(part, axis=0)
             print(f"| **{vname}** | mean of {label} | {mean[0]:.2f} | F1 {mean[1]:.3f} | "
                   f"F1 {mean[2]:.3f} | {mean[3]:.2f} | {mean[4]:.2f} |", flush=True)
