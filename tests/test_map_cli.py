@@ -251,6 +251,7 @@ def test_register_runs_and_says_what_it_did(cli, city, tmp_path) -> None:
               "--register", "--gps-sigma", "3", "--heading-sigma", "3", *LOW)
     assert res.code == 0, res.stderr
     assert "camera(s) registered first" in res.stderr
+    assert "register: cameras registered" in res.stdout
     meta = read_meta(tmp_path / "m.gpkg")
     assert '"register": true' in " ".join(meta.values()), meta
     res = cli("map", city, "--model", _model(city), "--out", tmp_path / "g.gpkg",
