@@ -82,12 +82,7 @@ def places_on_poses(places: DetectionPlaces, image: np.ndarray, cam_pos: np.ndar
                     heading_shift_deg: np.ndarray) -> DetectionPlaces:
     """Each view's place carried with its camera to cam_pos (M, 2) and turned clockwise
     by heading_shift_deg (M,) about it."""
-    a = np.radians(heading_shift_deg[image])
-    d = places.pos - places.cam
-    turned = np.stack([d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a),
-                       -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)], axis=1)
-    cam = cam_pos[image]
-    return DetectionPlaces(cam + turned, cam, places.bearing_deg + heading_shift_deg[image])
+    return places.moved(cam_pos[image] - places.cam, heading_shift_deg[image])
 
 
 class TreeScorer:

@@ -127,8 +127,7 @@ def main(argv: list[str] | None = None) -> int:
         label_bytes.append(len(pickle.dumps(package, protocol=4)))
         rows = np.flatnonzero(np.isin(table.image, mine))
         held = {"local": table.take(rows),
-                "places": DetectionPlaces(places.pos[rows], places.cam[rows],
-                                          places.bearing_deg[rows])}
+                "places": places.take(rows)}
         t0 = time.perf_counter()
         out = _refine_rank_tiles(package, held, images, c["frame"], ok, options, plan, rank)
         seconds.append(time.perf_counter() - t0)

@@ -112,9 +112,8 @@ def test_views_only_meet_their_own_class() -> None:
     one = RegisterOptions(sweeps=1)
     mixed = register_cameras(places, image, label, len(gps), SIGMA_M, SIGMA_DEG, one)
     keep = image != 3
-    without = register_cameras(DetectionPlaces(places.pos[keep], places.cam[keep],
-                                               places.bearing_deg[keep]),
-                               image[keep], label[keep], len(gps), SIGMA_M, SIGMA_DEG, one)
+    without = register_cameras(places.take(keep), image[keep], label[keep], len(gps),
+                               SIGMA_M, SIGMA_DEG, one)
     others = np.delete(np.arange(len(gps)), 3)
     for got, want in ((mixed.shift_m, without.shift_m), (mixed.turn_deg, without.turn_deg)):
         np.testing.assert_allclose(got[others] - got[others[0]],

@@ -307,8 +307,7 @@ def test_ranks_refining_their_tiles_give_the_one_process_refinement(city) -> Non
         package = pickle.loads(pickle.dumps(_rank_labels(table, labels, fused, mine)))
         rows = np.flatnonzero(np.isin(table.image, mine))
         held = {"local": table.take(rows),
-                "places": DetectionPlaces(places.pos[rows], places.cam[rows],
-                                          places.bearing_deg[rows])}
+                "places": places.take(rows)}
         results = _refine_rank_tiles(package, held, images, frame, ok, options, plan, rank)
         gathered += _decode_results(pickle.loads(pickle.dumps(results)), table, len(images))
     assert sorted(r.tile for r in gathered) == list(range(len(tiles)))
@@ -327,8 +326,7 @@ def test_ranks_refining_their_tiles_give_the_one_process_refinement(city) -> Non
     for rank in range(2):
         rows = np.flatnonzero(np.isin(table.image, plan.images_of(rank)))
         held = {"local": table.take(rows),
-                "places": DetectionPlaces(places.pos[rows], places.cam[rows],
-                                          places.bearing_deg[rows])}
+                "places": places.take(rows)}
         assert shifts[rank]["shift"].nbytes + shifts[rank]["turn"].nbytes == 24 * len(rows)
         seen = _refined_places(shifts[rank], held, plan, rank)
         np.testing.assert_array_equal(seen.pos, one.det_pos[rows])

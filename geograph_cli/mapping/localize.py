@@ -34,12 +34,21 @@ class DetectionPlaces:
         the bearing turned as well. Refinement, registration and the torchrun ranks all
         rebuild places with this."""
         cam = self.cam + det_shift_m
-        a = np.radians(det_turn_deg)
-        d = self.pos + det_shift_m - cam
-        east = d[:, 0] * np.cos(a) + d[:, 1] * np.sin(a)
-        north = -d[:, 0] * np.sin(a) + d[:, 1] * np.cos(a)
-        return DetectionPlaces(cam + np.stack([east, north], axis=1).reshape(-1, 2), cam,
+        return DetectionPlaces(cam + turned(self.pos - self.cam, det_turn_deg), cam,
                                self.bearing_deg + det_turn_deg)
+
+    def take(self, rows: np.ndarray) -> DetectionPlaces:
+        """The places of rows (an index or mask over the N detections)."""
+        return DetectionPlaces(self.pos[rows], self.cam[rows], self.bearing_deg[rows])
+
+
+def turned(vectors: np.ndarray, turn_deg: np.ndarray | float) -> np.ndarray:
+    """(N, 2) east/north vectors turned clockwise by turn_deg degrees (one angle, or one
+    per vector (N,)): a vector at bearing b comes out at bearing b + turn."""
+    vectors = np.asarray(vectors, dtype=float).reshape(-1, 2)
+    a = np.radians(turn_deg)
+    return np.stack([vectors[:, 0] * np.cos(a) + vectors[:, 1] * np.sin(a),
+                     -vectors[:, 0] * np.sin(a) + vectors[:, 1] * np.cos(a)], axis=1)
 
 
 @torch.inference_mode()

@@ -25,7 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from geograph_cli.mapping.localize import DetectionPlaces
+from geograph_cli.mapping.localize import DetectionPlaces, turned
+from geograph_cli.mapping.windows import detections_by_camera
 
 
 @dataclass(frozen=True)
@@ -86,13 +87,6 @@ def _view_scores(own: np.ndarray, own_label: np.ndarray, others: np.ndarray,
     return total
 
 
-def _turned(vectors: np.ndarray, turn_deg: float) -> np.ndarray:
-    """(n, 2) east/north vectors turned clockwise by turn_deg."""
-    a = np.radians(turn_deg)
-    return np.stack([vectors[:, 0] * np.cos(a) + vectors[:, 1] * np.sin(a),
-                     -vectors[:, 0] * np.sin(a) + vectors[:, 1] * np.cos(a)], axis=1)
-
-
 def _best_pose(cam: np.ndarray, vectors: np.ndarray, labels: np.ndarray,
                others: np.ndarray, other_labels: np.ndarray, sigma_gps_m: float,
                sigma_heading_deg: float, options: RegisterOptions
@@ -106,7 +100,7 @@ def _best_pose(cam: np.ndarray, vectors: np.ndarray, labels: np.ndarray,
         * sigma_heading_deg
 
     def score(xs: np.ndarray, ys: np.ndarray, turn: float) -> np.ndarray:
-        own = cam + _turned(vectors, turn)
+        own = cam + turned(vectors, turn)
         s = _view_scores(own, labels, others, other_labels, xs, ys, options.kernel_m,
                          options.floor)
         prior = (xs[:, None] ** 2 + ys[None, :] ** 2) / (2.0 * sigma_gps_m ** 2)
@@ -146,9 +140,7 @@ def register_cameras(places: DetectionPlaces, det_image: np.ndarray, det_label: 
         return Registration(shift, turn, registered)
     cam_pos = np.zeros((num_cameras, 2))
     cam_pos[det_image] = places.cam
-    order = np.argsort(det_image, kind="stable")
-    starts = np.searchsorted(det_image[order], np.arange(num_cameras + 1))
-    views = [order[starts[c]:starts[c + 1]] for c in range(num_cameras)]
+    views = detections_by_camera(det_image, num_cameras)
     has = np.array([len(v) > 0 for v in views])
     if usable is not None:
         has &= np.asarray(usable, dtype=bool)

@@ -133,11 +133,9 @@ def refine_tile(t: int, tiles: list[Tile], margin_m: float, labels: np.ndarray,
     failure = None
     if len(sub_rows):
         sub_table = replace(table.take(sub_rows), image=cam_local.astype(np.int64))
-        sub_places = DetectionPlaces(places.pos[sub_rows], places.cam[sub_rows],
-                                     places.bearing_deg[sub_rows])
         try:
-            sol = refine_map(obj_local.astype(np.int64), obj_pos[objs], sub_table, sub_places,
-                             _take_images(images, cams), options)
+            sol = refine_map(obj_local.astype(np.int64), obj_pos[objs], sub_table,
+                             places.take(sub_rows), _take_images(images, cams), options)
         except RefineError as exc:
             failure = str(exc)
         else:
