@@ -295,10 +295,17 @@ class _Ranks:
 
 
 def _attempt(call: Callable[..., Any], *args: Any) -> tuple[Any, Exception | None]:
+    """(call(*args), None), or (None, the exception it raised): a rank's failure is sent
+    with the next collective instead of leaving the others waiting."""
     try:
         return call(*args), None
     except Exception as exc:  # reported to every rank by the next collective
         return None, exc
+
+
+def _first_failure(answers: list[tuple[str | None, Any]]) -> tuple[int, str] | None:
+    """(rank, reason) of the first rank whose gathered answer (reason, value) failed."""
+    return next(((k, why) for k, (why, _) in enumerate(answers) if why is not None), None)
 
 
 # --- the rank's own work --------------------------------------------------------------------
@@ -549,8 +556,7 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
         failure: tuple[int, str] | None = None
         if rank == 0:
             assert gathered is not None
-            failure = next(((k, why) for k, (why, _) in enumerate(gathered)
-                            if why is not None), None)
+            failure = _first_failure(gathered)
             if failure is None:
                 stats.add_time("exchange", time.perf_counter() - t_send)
                 resolved, error = _attempt(_resolve, gathered, main, setup, frame, ok,
@@ -584,8 +590,7 @@ def _distributed_run(src: Path, model: Path, out: Path, options: MapOptions,
         shifts: list[Any] | None = None
         if rank == 0:
             assert refined is not None
-            failure = next(((k, why) for k, (why, _) in enumerate(refined)
-                            if why is not None), None)
+            failure = _first_failure(refined)
             if failure is None:
                 assert merged is not None
                 stats.add_time("exchange", time.perf_counter() - t_send)

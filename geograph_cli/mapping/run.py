@@ -188,15 +188,14 @@ def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTab
         gnn = CachedEdgeScorer(gnn, table.image)
     seen = places
     if options.register and options.register_unused_reason() is None:
-        registration = register_cameras(places, table.image, table.label, len(images),
-                                        options.gps_sigma_m, options.heading_sigma_deg,
-                                        RegisterOptions(radius_m=options.window_radius_m),
-                                        cameras.usable)
-        seen = registration.places(places, table.image)
-        if stats is not None and registration.registered.any():
-            stats.registered = int(registration.registered.sum())
-            stats.register_shift_m = float(np.hypot(
-                *registration.shift_m[registration.registered].T).mean())
+        seen = registered_places(places, table, cameras, len(images), options, stats)
+    # Every round before the last refines tile by tile as the final one does, so a tiled
+    # map refines in tiles throughout; the tiles depend only on the cameras.
+    tiled = None
+    if rounds > 1 and options.tile_size_m:
+        usable = (cameras.usable if cameras.usable is not None
+                  else np.ones(len(images), dtype=bool))
+        tiled = map_tiles(images, usable, frame, options)
     for r in range(rounds):
         last = r == rounds - 1
         scorer = combined_scorer(gnn, GeometryEdgeScorer(seen.pos, seen.cam, table.image),
@@ -209,14 +208,27 @@ def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTab
                              table.label, table.image)
         if not last and len(fused.east):
             # A failed solve keeps the GPS places (refine_stage's own fallback), silently:
-            # the final refinement reports it if it fails again. Tile by tile as the final
-            # one, so a tiled map refines in tiles throughout.
-            usable = (cameras.usable if cameras.usable is not None
-                      else np.ones(len(images), dtype=bool))
-            tiled = map_tiles(images, usable, frame, options) if options.tile_size_m else None
+            # the final refinement reports it if it fails again.
             seen = refine_stage(labels, fused, table, places, images, options, MapStats(),
                                 lambda message: None, tiled)[2]
     return labels, fused
+
+
+def registered_places(places: DetectionPlaces, table: DetectionTable, cameras: CameraSet,
+                      num_images: int, options: MapOptions, stats: MapStats | None = None
+                      ) -> DetectionPlaces:
+    """The detections' places on cameras registered on their neighbours' views
+    (mapping.register, within options' GPS and compass sigmas); stats gets how many
+    cameras were registered and their mean move (metres)."""
+    registration = register_cameras(places, table.image, table.label, num_images,
+                                    options.gps_sigma_m, options.heading_sigma_deg,
+                                    RegisterOptions(radius_m=options.window_radius_m),
+                                    cameras.usable)
+    if stats is not None and registration.registered.any():
+        stats.registered = int(registration.registered.sum())
+        stats.register_shift_m = float(np.hypot(
+            *registration.shift_m[registration.registered].T).mean())
+    return registration.places(places, table.image)
 
 
 def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
