@@ -2,12 +2,19 @@
 
 A synthetic city from ``geograph synth`` with GPS and compass noise; every annotated box
 is a detection (no detector), the annotations' instance ids are the association (no GNN),
-each box is placed on flat ground from its camera's noisy pose. The script then runs the
-map's fusion, and the refinement stage (mapping.refine) on top, and prints the error of
-the objects (mean, median, p90 against the true positions), of the cameras (position
-before / after against truth/cameras.csv) and of the headings, for each noise level.
+each box is placed on flat ground from its camera's noisy pose (geometry.box_ground_point:
+half a pixel above the box's lower edge). The script then runs the map's fusion, and the
+refinement stage (mapping.refine) on top, and prints the error of the objects (mean,
+median, p90 against the true positions), of the cameras (position before / after against
+truth/cameras.csv) and of the headings, for each noise level and range prior sigma.
+
+"gauge" is what no refinement on bearings can remove: each connected block of cameras
+(a street whose cameras share objects) is held in place by its GPS alone, so the mean GPS
+error of its cameras stays in all of it; the column is that error's length, averaged over
+the objects seen twice.
 
 Run: python benchmarks/refine_map.py [--cameras 96] [--noise 2,2 5,5] [--seed 21]
+         [--range-sigma 0.3 0.1]
 """
 
 from __future__ import annotations
@@ -21,6 +28,8 @@ import time
 from pathlib import Path
 
 import numpy as np
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 
 def synth(root: Path, cameras: int, gps: float, heading: float, seed: int) -> Path:
@@ -35,7 +44,21 @@ def synth(root: Path, cameras: int, gps: float, heading: float, seed: int) -> Pa
     return root / "data"
 
 
-def run(data: Path) -> dict[str, float]:
+def block_gauge_m(image: np.ndarray, labels: np.ndarray, gps_error: np.ndarray,
+                  objects: np.ndarray) -> tuple[np.ndarray, int]:
+    """The length (len(objects),) m of the mean GPS error (M, 2) m of the cameras in the
+    block (connected over shared objects) that sees each of ``objects`` (object indices),
+    and the number of blocks."""
+    n_img, n_obj = len(gps_error), int(labels.max()) + 1
+    graph = coo_matrix((np.ones(len(image)), (image, n_img + labels)),
+                       shape=(n_img + n_obj, n_img + n_obj))
+    _, block = connected_components(graph, directed=False)
+    cams = np.unique(image)
+    mean = {b: gps_error[cams[block[cams] == b]].mean(axis=0) for b in np.unique(block[cams])}
+    return np.array([np.linalg.norm(mean[block[n_img + k]]) for k in objects]), len(mean)
+
+
+def run(data: Path, range_sigma: float) -> dict[str, float]:
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.geometry import LocalFrame, camera_from_dict
     from geograph_cli.geometry.projection import box_ground_point, pixel_to_local
@@ -72,7 +95,7 @@ def run(data: Path) -> dict[str, float]:
     before = np.hypot(fused.east - true_pos[:, 0], fused.north - true_pos[:, 1])
     t0 = time.perf_counter()
     refined = refine_map(labels, np.stack([fused.east, fused.north], 1), table, places, images,
-                         RefineOptions())
+                         RefineOptions(range_sigma_frac=range_sigma))
     seconds = time.perf_counter() - t0
     after = np.linalg.norm(refined.obj_pos - true_pos, axis=1)
     with (data.parent / "world" / "truth" / "cameras.csv").open() as fh:
@@ -90,7 +113,12 @@ def run(data: Path) -> dict[str, float]:
     multi = np.bincount(labels, minlength=len(ids))
     views = np.array([len(np.unique(image[labels == k])) for k in range(len(ids))])
     two = (views >= 2) & (multi > 0)
-    return {"objects": len(ids), "seen_twice": int(two.sum()),
+    # Objects seen twice only: a block is cameras linked by objects two of them see.
+    shared = two[labels]
+    gauge, blocks = block_gauge_m(image[shared], labels[shared],
+                                  np.stack([ce - te, cn - tn], 1), np.flatnonzero(two))
+    return {"objects": len(ids), "seen_twice": int(two.sum()), "gauge": gauge,
+            "blocks": blocks,
             "obj_before": before[two], "obj_after": after[two],
             "cam_before": cam_before, "cam_after": cam_after,
             "head_before": head_before, "head_after": head_after, "seconds": seconds}
@@ -102,11 +130,13 @@ def main() -> None:
     ap.add_argument("--noise", nargs="+", default=["2,2", "5,5"],
                     help="GPS sigma (m), heading sigma (deg) pairs")
     ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--range-sigma", type=float, nargs="+", default=[0.3],
+                    help="range prior sigmas, fractions of the range (0.3: the map's)")
     args = ap.parse_args()
-    print("| GPS / heading σ | objects (≥2 views) | object error before → after: mean / "
-          "median / p90 (m) | camera error before → after: mean / p90 (m) | heading error "
-          "before → after: mean / p90 (°) | refine s |")
-    print("|---|---|---|---|---|---|")
+    print("| GPS / heading σ | range σ | objects (≥2 views) | object error before → after: "
+          "mean / median / p90 (m) | blocks | gauge (m) | camera error before → after: "
+          "mean / p90 (m) | heading error before → after: mean / p90 (°) | refine s |")
+    print("|---|---|---|---|---|---|---|---|---|")
 
     def f(a: np.ndarray) -> str:
         return f"{a.mean():.2f} / {np.median(a):.2f} / {np.quantile(a, 0.9):.2f}"
@@ -117,11 +147,14 @@ def main() -> None:
     for pair in args.noise:
         gps, heading = (float(v) for v in pair.split(","))
         with tempfile.TemporaryDirectory() as tmp:
-            r = run(synth(Path(tmp), args.cameras, gps, heading, args.seed))
-        print(f"| {gps:g} m / {heading:g}° | {r['objects']} ({r['seen_twice']}) | "
-              f"{f(r['obj_before'])} → {f(r['obj_after'])} | {g(r['cam_before'])} → "
-              f"{g(r['cam_after'])} | {g(r['head_before'])} → {g(r['head_after'])} | "
-              f"{r['seconds']:.1f} |", flush=True)
+            data = synth(Path(tmp), args.cameras, gps, heading, args.seed)
+            for range_sigma in args.range_sigma:
+                r = run(data, range_sigma)
+                print(f"| {gps:g} m / {heading:g}° | {range_sigma:g} | {r['objects']} "
+                      f"({r['seen_twice']}) | {f(r['obj_before'])} → {f(r['obj_after'])} | "
+                      f"{r['blocks']} | {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
+                      f"{g(r['cam_after'])} | {g(r['head_before'])} → {g(r['head_after'])} | "
+                      f"{r['seconds']:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

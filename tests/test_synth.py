@@ -15,7 +15,14 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from geograph_cli.geometry import Equirectangular, LocalFrame, Pinhole, local_to_pixel
+from geograph_cli.geometry import (
+    Equirectangular,
+    LocalFrame,
+    Pinhole,
+    box_ground_point,
+    local_to_pixel,
+    pixel_to_local,
+)
 from geograph_cli.synth import Renderer, SynthConfig, build_city, generate_city
 from geograph_cli.synth.city import (
     LANE_OFFSET_M,
@@ -127,7 +134,7 @@ def test_box_bottom_centre_is_the_projected_true_ground_point(pano: Path) -> Non
     truth = {int(r["instance_id"]): r for r in _read_csv(pano / "truth/objects.csv")
              if r["labelled"] == "1"}
     camera = Equirectangular(W, H)
-    dx, dy = [], []
+    dx, dy, ratio = [], [], []
     for image_id, root in _xml_views(pano).items():
         cam = cams[image_id]
         ce, cn = frame.to_local(float(cam["lat"]), float(cam["lon"]))
@@ -141,10 +148,19 @@ def test_box_bottom_centre_is_the_projected_true_ground_point(pano: Path) -> Non
             dx.append((x0 + x1) / 2 - gx)
             dy.append(y1 - gy)
             assert x0 <= gx <= x1
+            # Flat-ground range from the box's contact point (half a pixel above y1).
+            bx, by = box_ground_point(np.array([[x0, 0.0, x1, y1]]))
+            rng = pixel_to_local(camera, float(cam["heading_deg"]), bx, by)[3][0]
+            ratio.append(rng / math.hypot(oe - ce, on - cn))
+    dy = np.asarray(dy)
+    # The ground point lies inside the box's lowest pixel row: the lower edge y1 is
+    # half a pixel below it on average (what box_ground_point takes off).
+    assert 0.3 <= dy.mean() <= 0.7
     dx, dy = np.abs(dx), np.abs(dy)
     assert len(dx) > 30
     assert dy.max() <= 1.5
     assert np.mean(dx <= 2.0) >= 0.95
+    assert abs(np.median(ratio) - 1.0) < 0.01
 
 
 def test_box_pixels_are_the_object_not_the_background(pano: Path) -> None:

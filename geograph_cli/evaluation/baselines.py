@@ -73,7 +73,9 @@ def detection_rays(batch: SceneBatch, view: np.ndarray, boxes: np.ndarray) -> De
     pixels in the batch's global views ``view``."""
     view = np.asarray(view, dtype=int).reshape(-1)
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
-    x, y = box_ground_point(boxes)
+    # Model-input boxes: the pixel they were drawn on is not known here, and half of
+    # one (a few % of range) is far below the proximity's sigma: read the raw edge.
+    x, y = box_ground_point(boxes, pixel_px=0.0)
     az, rng = np.zeros(len(view)), np.full(len(view), np.nan)
     ground = np.full((len(view), 2), np.nan)
     latlon = batch.cam_latlon.detach().cpu().double().numpy()

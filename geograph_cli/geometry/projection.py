@@ -59,7 +59,15 @@ def local_to_pixel(camera: CameraModel, heading_deg: float, east: np.ndarray | f
     return camera.direction_to_pixel(azimuth - heading_deg, tilt)
 
 
-def box_ground_point(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Bottom centre of xyxy boxes (N, 4) in pixels -> (x, y), each (N,)."""
+def box_ground_point(boxes: np.ndarray, pixel_px: float = 1.0
+                     ) -> tuple[np.ndarray, np.ndarray]:
+    """Where xyxy boxes (N, 4) pixels meet the ground -> (x, y) pixels, each (N,).
+
+    A box's y1 is the lower edge of its lowest pixel row (VOC, COCO and ``geograph
+    synth`` alike), so the object meets the ground inside that row: at y1 - pixel_px / 2
+    on average, pixel_px being one pixel of the image the box was drawn on, in the boxes'
+    units. Read at y1 itself, every flat-ground range comes out short by half a pixel of
+    tilt (2 % at 20 m, 6 % at 60 m on a 1024-wide panorama). x is the box's centre.
+    """
     boxes = np.asarray(boxes, dtype=float).reshape(-1, 4)
-    return (boxes[:, 0] + boxes[:, 2]) / 2.0, boxes[:, 3]
+    return (boxes[:, 0] + boxes[:, 2]) / 2.0, boxes[:, 3] - 0.5 * pixel_px

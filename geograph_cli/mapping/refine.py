@@ -31,13 +31,16 @@ class RefineError(RuntimeError):
 class RefineOptions:
     """sigma_gps_m: GPS sigma per axis (m); sigma_heading_deg: compass sigma (deg);
     bearing_floor_deg and bearing_box_frac: a detection's bearing sigma is the larger of
-    the floor and this fraction of its box's angular width; outlier_gate in sigmas."""
+    the floor and this fraction of its box's angular width; outlier_gate in sigmas;
+    range_sigma_frac: the range prior's sigma as a fraction of the range (0.3 suits the
+    geo net's ranges, std about 17 % with a pull to the mean)."""
 
     sigma_gps_m: float = 2.0
     sigma_heading_deg: float = 2.0
     bearing_floor_deg: float = 0.5
     bearing_box_frac: float = 0.1
     outlier_gate: float = 3.0
+    range_sigma_frac: float = 0.3
 
 
 def box_angular_width_deg(table: DetectionTable, images: MapImages) -> np.ndarray:
@@ -93,6 +96,7 @@ def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
                           np.zeros((n_img, 2)), np.zeros(n_img), 0, None)
     settings = RefineSettings(sigma_gps_m=options.sigma_gps_m,
                               sigma_heading_deg=options.sigma_heading_deg,
+                              range_sigma_frac=options.range_sigma_frac,
                               outlier_gate=options.outlier_gate)
     try:
         sol = refine_cameras(gps, table.image[rows], labels[rows], places.bearing_deg[rows],

@@ -111,7 +111,10 @@ def ground_offsets(cam: CameraParams, heading_deg: torch.Tensor, x: torch.Tensor
 
 
 def box_bottom_centre(boxes: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-    """xyxy boxes (n, 4) pixels -> bottom centre (x, y), (n,) each."""
+    """xyxy boxes (n, 4) pixels -> bottom centre (x, y), (n,) each.
+
+    The raw lower edge (not geometry.box_ground_point's half pixel up): the geo net
+    learned its range correction on this reading, so changing it means retraining."""
     return (boxes[:, 0] + boxes[:, 2]) / 2.0, boxes[:, 3]
 
 
