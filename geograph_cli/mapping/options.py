@@ -27,6 +27,10 @@ WINDOW_EDGE_THRESHOLD = 0.25
 # Association rounds of a windows map, one process or torchrun (the second scores
 # geometry on the cameras refined after the first).
 DEFAULT_ASSOCIATION_ROUNDS = 2
+# --register left unset comes on at this --gps-sigma (metres): on four cities with GPS off
+# by 4-5 m, registration at --gps-sigma 4 or 5 raised F1@4 m in every one (means 0.41 ->
+# 0.51, 0.40 -> 0.52); told 4-5 m of a GPS good to 2 m it costs (README, Results).
+REGISTER_AUTO_GPS_SIGMA_M = 4.0
 
 
 # The settings that change the map; a resumed run must share them with the interrupted one.
@@ -65,7 +69,9 @@ class MapOptions:
     against views expected x ray consistency, mapping.evidence) or 'detections' (the mean
     detection score alone). refine: cameras and objects adjusted together after
     association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
-    heading_sigma_deg. edges: where pair scores come from: 'gnn' (the model), 'geometry'
+    heading_sigma_deg; register: round 1's geometry on cameras registered on each other
+    first (mapping.register; None: when gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M, see
+    registers). edges: where pair scores come from: 'gnn' (the model), 'geometry'
     (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
     'max'. nested_overlap: a box covered this much (intersection over its area) by a
     higher-scoring box of its class in its image is dropped before association (1: none).
@@ -98,7 +104,7 @@ class MapOptions:
     edges: str = "mean"
     nested_overlap: float = 0.6
     association_rounds: int | None = None
-    register: bool = False
+    register: bool | None = None
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None
@@ -150,6 +156,14 @@ class MapOptions:
             return "--edges gnn"
         return None
 
+    def registers(self) -> bool:
+        """Whether round 1 scores geometry on registered cameras: register, or left None,
+        gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M; never where register_unused_reason
+        says it would change nothing."""
+        wanted = (self.gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M if self.register is None
+                  else self.register)
+        return wanted and self.register_unused_reason() is None
+
     def rounds(self) -> int:
         """How many association rounds a map runs (one process or torchrun): 1 where
         one_round_reason says why, else association_rounds (None: the default)."""
@@ -162,6 +176,7 @@ class MapOptions:
         """The options that change the result (not speed, input or output settings)."""
         data = {k: getattr(self, k) for k in RESULT_SETTINGS}
         data["classes"] = None if self.classes is None else list(self.classes)
+        data["register"] = self.registers()  # what the run does, left unset or not
         return data
 
 

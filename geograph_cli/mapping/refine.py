@@ -22,6 +22,26 @@ from geograph_cli.mapping.detect import DetectionTable, MapImages
 from geograph_cli.mapping.evidence import views_per_object
 from geograph_cli.mapping.localize import DetectionPlaces
 
+# Refined cameras that moved this share of --gps-sigma (RMS per axis) or more: the GPS is
+# likely worse than the prior lets them move. Measured at --gps-sigma 2: 0.48-0.84 on
+# nine cities with GPS errors of 1-2 m, 0.99-1.08 on five with 3-5 m (README, Results).
+GPS_HINT_SHARE = 0.95
+
+
+def gps_sigma_hint(camera_shift_m: np.ndarray, sigma_gps_m: float) -> str | None:
+    """A line for the user when the refined cameras (C, 2) metres of shift moved about as
+    far as the GPS prior sigma_gps_m lets them, else None. Cameras that did not move
+    (nothing shared to refine on) do not count."""
+    moved = camera_shift_m[np.any(camera_shift_m != 0.0, axis=1)]
+    if len(moved) < 2:
+        return None
+    rms = float(np.sqrt(np.mean(moved ** 2)))
+    if rms < GPS_HINT_SHARE * sigma_gps_m:
+        return None
+    return (f"refine: cameras moved {rms:.1f} m RMS per axis, as far as --gps-sigma "
+            f"{sigma_gps_m:g} lets them: the GPS is likely worse than that; if so, give its "
+            "error as --gps-sigma")
+
 
 class RefineError(RuntimeError):
     """The adjustment could not be solved (a degenerate block); the map keeps GPS poses."""

@@ -43,7 +43,7 @@ from geograph_cli.mapping.global_association import CameraSet, labels_from_objec
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
 from geograph_cli.mapping.options import MapOptions, MapStats
-from geograph_cli.mapping.refine import RefineError, refine_map
+from geograph_cli.mapping.refine import RefineError, gps_sigma_hint, refine_map
 from geograph_cli.mapping.register import RegisterOptions, register_cameras
 from geograph_cli.mapping.result import MapResult
 from geograph_cli.mapping.store import PartialStore
@@ -175,7 +175,7 @@ def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTab
                         ) -> tuple[np.ndarray, FusedObjects]:
     """Window association in options.rounds() rounds: labels (N,) and fused objects.
 
-    Round 1 scores geometry on the GPS poses, or with options.register on the cameras
+    Round 1 scores geometry on the GPS poses, or where options.registers() on the cameras
     registered on each other (mapping.register; stats counts them and their mean move).
     Each later round refines the cameras with the previous round's objects and scores
     geometry on the refined per-view places, where two views of one tree agree far better
@@ -187,7 +187,7 @@ def associate_in_rounds(gnn: EdgeScorer, cameras: CameraSet, table: DetectionTab
     if rounds > 1 and options.edges != "geometry":
         gnn = CachedEdgeScorer(gnn, table.image)
     seen = places
-    if options.register and options.register_unused_reason() is None:
+    if options.registers():
         seen = registered_places(places, table, cameras, len(images), options, stats)
     # Every round before the last refines tile by tile as the final one does, so a tiled
     # map refines in tiles throughout; the tiles depend only on the cameras.
@@ -305,6 +305,9 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
     moved = np.hypot(*refined.camera_shift_m.T)
     stats.camera_shift_m = float(np.mean(moved[np.unique(table.image)])) if len(table) \
         else 0.0
+    hint = gps_sigma_hint(refined.camera_shift_m[np.unique(table.image)], options.gps_sigma_m)
+    if hint is not None:
+        issue(hint)
     kept = np.where(refined.outlier, -1, labels)
     alive = np.bincount(kept[kept >= 0], minlength=len(pos)) > 0
     kept = drop_objects(kept, alive)

@@ -166,12 +166,13 @@ def map_command(
     refine: bool = typer.Option(
         True, "--refine/--no-refine",
         help="Adjust camera positions and headings jointly with the objects they see."),
-    register: bool = typer.Option(
-        False, "--register/--no-register",
+    register: bool | None = typer.Option(
+        None, "--register/--no-register",
         help="Before association, move each camera to where its views best meet its "
-             "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). For GPS "
-             "errors of several metres: give them as --gps-sigma / --heading-sigma. "
-             "At 2 m it costs accuracy (README, Results)."),
+             "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). Default: on "
+             "when --gps-sigma is 4 m or more, for GPS errors of several metres (give them "
+             "as --gps-sigma / --heading-sigma); at 2 m it costs accuracy (README, "
+             "Results).", show_default=False),
     gps_sigma: float = typer.Option(
         2.0, "--gps-sigma", help="GPS error of a camera, metres per axis (refine, --register)."),
     heading_sigma: float = typer.Option(
@@ -289,6 +290,6 @@ def register(app: typer.Typer) -> None:
         "map", help=map_command.__doc__,
         epilog="Example: geograph map photos/ -o trees.gpkg  (the newest runs/*/best.pt; "
                "--model runs/r1 to choose)\n\n"
-               "GPS off by several metres: geograph map photos/ -o trees.gpkg --register "
-               "--gps-sigma 5 --heading-sigma 5",
+               "GPS off by several metres: geograph map photos/ -o trees.gpkg "
+               "--gps-sigma 5 --heading-sigma 5  (registers the cameras first)",
     )(map_command)
