@@ -12,7 +12,9 @@ before) and over all eleven. Not a test; run:
         --variants '{"today": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
 
 A variant is a JSON object of MapOptions fields. `--set noisy` maps four cities at GPS
-4-5 m / 4-5 degrees instead (for `--register`).
+4-5 m / 4-5 degrees instead (for `--register`), `--set noisy2` four more at 4-6 m and
+`--set check` eight at 1.5-3 m (made to check registration following --gps-sigma and the
+refinement's GPS warning on cities none of it was chosen on).
 """
 
 from __future__ import annotations
@@ -72,6 +74,38 @@ NOISY_CITIES = {
     "s63 (gps 5, heading 5)": CITIES["s63 (gps 5, heading 5, held out)"],
 }
 
+_SMALL = ["--width", "1024", "--height", "512"]
+# Made in session 7 after registration followed --gps-sigma, to check that rule and the
+# refinement's GPS hint on cities none of it was chosen on: `--set noisy2` (GPS 4-6 m) and
+# `--set check` (the other eight, GPS 1.5-3 m).
+NOISY2_CITIES = {
+    "v206 (gps 5, heading 5)": ["--cameras", "64", "--seed", "206", "--gps-noise", "5",
+                                "--heading-noise", "5"],
+    "v207 (gps 5, heading 5, density 1.3)": ["--cameras", "48", *_SMALL, "--seed", "207",
+                                             "--gps-noise", "5", "--heading-noise", "5",
+                                             "--density", "1.3"],
+    "v208 (gps 4, heading 3)": ["--cameras", "48", *_SMALL, "--seed", "208", "--gps-noise",
+                                "4", "--heading-noise", "3"],
+    "v212 (gps 6, heading 4)": ["--cameras", "64", *_SMALL, "--seed", "212", "--gps-noise",
+                                "6", "--heading-noise", "4"],
+}
+CHECK_CITIES = {
+    "v201": ["--cameras", "48", *_SMALL, "--seed", "201"],
+    "v202 (density 1.5)": ["--cameras", "64", "--seed", "202", "--density", "1.5"],
+    "v203 (gps 2.5, heading 2.5)": ["--cameras", "48", *_SMALL, "--seed", "203",
+                                    "--gps-noise", "2.5", "--heading-noise", "2.5"],
+    "v204 (96 cameras)": ["--cameras", "96", *_SMALL, "--seed", "204"],
+    "v205 (2048x1024, density 0.8)": ["--cameras", "48", "--width", "2048", "--height",
+                                      "1024", "--seed", "205", "--density", "0.8"],
+    "v209 (gps 3, heading 3)": ["--cameras", "48", *_SMALL, "--seed", "209", "--gps-noise",
+                                "3", "--heading-noise", "3"],
+    "v210 (128 cameras)": ["--cameras", "128", *_SMALL, "--seed", "210"],
+    "v211 (gps 1.5, heading 1.5)": ["--cameras", "48", *_SMALL, "--seed", "211",
+                                    "--gps-noise", "1.5", "--heading-noise", "1.5"],
+}
+CITY_SETS = {"fresh": CITIES, "noisy": NOISY_CITIES, "noisy2": NOISY2_CITIES,
+             "check": CHECK_CITIES}
+
 
 def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
     """The city made and prepared under work (reused when already there)."""
@@ -92,14 +126,15 @@ def main() -> None:
     ap.add_argument("--model", type=Path, default=REFERENCE_MODEL)
     ap.add_argument("--variants", required=True, help="JSON: name -> MapOptions fields")
     ap.add_argument("--threads", type=int, default=2)
-    ap.add_argument("--set", choices=("fresh", "noisy"), default="fresh",
-                    help="fresh: the eleven cities; noisy: four at GPS 4-5 m")
+    ap.add_argument("--set", choices=tuple(CITY_SETS), default="fresh",
+                    help="fresh: the eleven cities; noisy: four at GPS 4-5 m; noisy2: four "
+                         "more at 4-6 m; check: eight at 1.5-3 m (the last two: session 7)")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
     variants = json.loads(args.variants)
     cities = []
-    for name, synth_args in (CITIES if args.set == "fresh" else NOISY_CITIES).items():
+    for name, synth_args in CITY_SETS[args.set].items():
         data = prepared_city(args.work, name, synth_args)
         cache = args.work / f"{name.split()[0]}_detections.pkl"
         cities.append((name, detect_once(args.model, data, None, cache),
