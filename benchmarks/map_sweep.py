@@ -31,7 +31,7 @@ from geograph_cli.mapping.input import read_map_input
 from geograph_cli.mapping.layers import map_layers
 from geograph_cli.mapping.localize import localise_detections
 from geograph_cli.mapping.options import MapOptions
-from geograph_cli.mapping.run import run_map
+from geograph_cli.mapping.run import run_map, track_smoothed
 from geograph_cli.mapping.store import PartialStore
 from geograph_cli.model.loading import load_model
 
@@ -59,8 +59,11 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
     """The MapResult of the map made from cached detections with MapOptions(**fields).
 
     scorer_for(table, frame) -> EdgeScorer replaces the model's edge scorer (None: the
-    model's GNN), as ``run_map`` allows."""
+    model's GNN), as ``run_map`` allows. The images' poses are track-smoothed first as
+    ``map_run`` does (MapOptions.smooth_track)."""
     net, cfg = loaded.model, loaded.config
+    options = MapOptions(**fields).for_model(cfg)
+    images = track_smoothed(images, options)
     if scorer_for is None:
         def scorer_for(table, frame):  # noqa: ANN001, ANN202
             return ModelEdgeScorer(net, images, table, frame)
@@ -70,7 +73,7 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
         return run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
                        scorer_for,
                        lambda table, frame: localise_detections(net, images, table, frame),
-                       store, MapOptions(**fields).for_model(cfg), cfg.detector.fpn_channels)
+                       store, options, cfg.detector.fpn_channels)
 
 
 def map_variant(loaded, inputs, images, chunks, fields: dict):  # noqa: ANN001, ANN201

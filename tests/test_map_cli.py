@@ -258,3 +258,34 @@ def test_register_runs_and_says_what_it_did(cli, city, tmp_path) -> None:
               "--register", "--edges", "gnn", *LOW)
     assert res.code == 0, res.stderr
     assert "--register: no effect with --edges gnn" in res.stderr
+
+
+def test_track_smoothing_moves_the_cameras_and_keeps_the_fixes(cli, city, tmp_path) -> None:
+    from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.geometry import LocalFrame
+
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "m.gpkg",
+              "--no-refine", *LOW)
+    assert res.code == 0, res.stderr
+    assert "camera(s) smoothed along their track" in res.stderr
+    assert "track: cameras smoothed" in res.stdout
+    cams = gpd.read_file(tmp_path / "m.gpkg", layer="cameras")
+    fixes = {c.image_id: c for c in PreparedDataset.open(city).cameras.values()}
+    lat = [fixes[i].lat for i in cams["image"]]
+    lon = [fixes[i].lon for i in cams["image"]]
+    # The layer keeps the fixes as read; the camera points are the smoothed positions.
+    assert cams["gps_lat"].tolist() == pytest.approx(lat, abs=1e-9)
+    assert cams["gps_lon"].tolist() == pytest.approx(lon, abs=1e-9)
+    frame = LocalFrame.around(cams["gps_lat"].to_numpy(), cams["gps_lon"].to_numpy())
+    e0, n0 = frame.to_local(cams["gps_lat"].to_numpy(), cams["gps_lon"].to_numpy())
+    e1, n1 = frame.to_local(cams.geometry.y.to_numpy(), cams.geometry.x.to_numpy())
+    moved = ((e1 - e0) ** 2 + (n1 - n0) ** 2) ** 0.5
+    assert cams["shift_m"].to_numpy() == pytest.approx(moved, abs=1e-3)
+    assert moved.max() > 0.01
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "raw.gpkg",
+              "--no-refine", "--no-smooth-track", *LOW)
+    assert res.code == 0, res.stderr
+    assert "smoothed" not in res.stderr
+    raw = gpd.read_file(tmp_path / "raw.gpkg", layer="cameras")
+    assert raw.geometry.y.tolist() == pytest.approx(lat, abs=1e-9)
+    assert '"smooth_track": false' in " ".join(read_meta(tmp_path / "raw.gpkg").values())

@@ -7,12 +7,11 @@ import numpy as np
 import pytest
 
 from geograph_cli.errors import UsageError
-from geograph_cli.mapping.distributed import check_distributed_options, without_auto_register
+from geograph_cli.mapping.distributed import check_distributed_options
 from geograph_cli.mapping.localize import DetectionPlaces
-from geograph_cli.mapping.options import REGISTER_AUTO_GPS_SIGMA_M, MapOptions
+from geograph_cli.mapping.options import MapOptions
 from geograph_cli.mapping.refine import gps_sigma_hint
 from geograph_cli.mapping.register import RegisterOptions, register_cameras
-from geograph_cli.mapping.run import MapProgress
 
 SIGMA_M, SIGMA_DEG = 3.0, 3.0
 
@@ -133,47 +132,25 @@ def test_the_map_options_say_when_registration_is_unused() -> None:
         check_distributed_options(MapOptions(tile_size_m=50.0, register=True))
 
 
-def test_register_left_unset_follows_the_gps_sigma() -> None:
+def test_registers_says_what_the_run_does() -> None:
     assert not MapOptions().registers()
-    assert not MapOptions(gps_sigma_m=REGISTER_AUTO_GPS_SIGMA_M - 0.5).registers()
-    assert MapOptions(gps_sigma_m=REGISTER_AUTO_GPS_SIGMA_M).registers()
-    assert MapOptions(gps_sigma_m=5.0).fingerprint()["register"] is True
-    # Said outright, the flag wins over the sigma; nothing registers where it can't work.
+    assert not MapOptions(gps_sigma_m=5.0).registers()  # the sigma alone turns nothing on
     assert MapOptions(register=True).registers()
-    assert not MapOptions(register=False, gps_sigma_m=5.0).registers()
-    assert not MapOptions(gps_sigma_m=5.0, edges="gnn").registers()
+    assert not MapOptions(register=True, edges="gnn").registers()
     assert not MapOptions(register=True, association="scenes").registers()
-    # A resumed run that said --register at 5 m matches one that left it to the sigma.
-    assert MapOptions(gps_sigma_m=5.0).fingerprint() == \
-        MapOptions(gps_sigma_m=5.0, register=True).fingerprint()
-
-
-class _Notes(MapProgress):
-    def __init__(self) -> None:
-        self.notes: list[str] = []
-
-    def note(self, message: str) -> None:
-        self.notes.append(message)
-
-
-def test_torchrun_ranks_do_not_register_by_default_and_say_so() -> None:
-    heard = _Notes()
-    ranks = without_auto_register(MapOptions(tile_size_m=50.0, gps_sigma_m=5.0), heard)
-    assert ranks.register is False and not ranks.registers()
-    assert len(heard.notes) == 1 and "--gps-sigma 5" in heard.notes[0]
-    quiet = _Notes()
-    assert without_auto_register(MapOptions(tile_size_m=50.0), quiet).register is False
-    assert quiet.notes == []
-    check_distributed_options(MapOptions(tile_size_m=50.0, gps_sigma_m=5.0))  # no error
+    # The map's record (and --resume's check) holds what ran, not what was asked.
+    assert MapOptions(register=True, edges="gnn").fingerprint()["register"] is False
+    assert MapOptions(register=True).fingerprint()["register"] is True
 
 
 def test_the_gps_hint_speaks_only_when_cameras_move_as_far_as_the_prior_allows() -> None:
     rng = np.random.default_rng(3)
     shift = rng.normal(0.0, 1.0, size=(40, 2))
-    assert gps_sigma_hint(shift * 1.5, 2.0) is None  # well inside the prior
-    line = gps_sigma_hint(shift * 2.2 / np.sqrt(np.mean(shift ** 2)), 2.0)
+    shift /= np.sqrt(np.mean(shift ** 2))  # 1 m RMS per axis
+    assert gps_sigma_hint(shift * 1.2, 2.0) is None  # well inside the prior
+    line = gps_sigma_hint(shift * 2.2, 2.0)
     assert line is not None and "2.2 m RMS" in line and "--gps-sigma 2" in line
     # Cameras that did not move (nothing to refine on) are not counted.
-    still = np.vstack([shift * 2.2 / np.sqrt(np.mean(shift ** 2)), np.zeros((400, 2))])
+    still = np.vstack([shift * 2.2, np.zeros((400, 2))])
     assert gps_sigma_hint(still, 2.0) is not None
     assert gps_sigma_hint(np.zeros((5, 2)), 2.0) is None

@@ -141,6 +141,9 @@ def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
     table.add_row("objects", str(stats.objects))
     table.add_row("mean views per object",
                   "-" if stats.objects == 0 else f"{stats.mean_views:.2f}")
+    if stats.smoothed:  # --smooth-track
+        table.add_row("track: cameras smoothed", str(stats.smoothed))
+        table.add_row("track: mean camera move", f"{stats.smooth_shift_m:.2f} m")
     if stats.registered:  # --register
         table.add_row("register: cameras registered", str(stats.registered))
         table.add_row("register: mean camera move", f"{stats.register_shift_m:.2f} m")

@@ -36,7 +36,10 @@ from geograph_cli.model.graph import flatten_pyramid, gather_node_features
 
 @dataclass
 class MapImages:
-    """The posed images of a map run, (M,) each; camera dicts at model-input size."""
+    """The posed images of a map run, (M,) each; camera dicts at model-input size.
+
+    lat / lon are the positions the map works from; gps_lat / gps_lon the fixes as read
+    where those differ (track smoothing, mapping.track), else None."""
 
     ids: list[str]
     paths: list[Path]
@@ -45,6 +48,8 @@ class MapImages:
     heading_deg: np.ndarray
     height_m: np.ndarray
     cameras: list[dict[str, Any]]
+    gps_lat: np.ndarray | None = None
+    gps_lon: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)

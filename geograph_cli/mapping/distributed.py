@@ -52,7 +52,7 @@ import pickle
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from datetime import timedelta
 from pathlib import Path
 from typing import Any
@@ -145,18 +145,6 @@ def check_distributed_options(options: MapOptions) -> None:
     if options.register:
         raise UsageError("--register: camera registration runs in one process only (not "
                          "yet on the ranks of torchrun); run without torchrun, or drop it")
-
-
-def without_auto_register(options: MapOptions, progress: MapProgress) -> MapOptions:
-    """The options the ranks map with: --register left unset is off under torchrun (it
-    runs in one process only); progress hears it where --gps-sigma would have turned it
-    on."""
-    if options.register is not None:
-        return options
-    if options.registers():
-        progress.note(f"note: --gps-sigma {options.gps_sigma_m:g}: cameras are not registered "
-                      "first under torchrun (registration runs in one process only)")
-    return replace(options, register=False)
 
 
 # --- what a rank reports -------------------------------------------------------------------
@@ -407,7 +395,6 @@ def distributed_map_run(src: Path, model: Path, out: Path, options: MapOptions,
     from geograph_cli.runtime import close_distributed, init_distributed
 
     check_distributed_options(options)
-    options = without_auto_register(options, progress)
     init_distributed(ctx, COLLECTIVE_TIMEOUT)
     try:
         return _distributed_run(src, model, out, options, progress, ctx)

@@ -43,16 +43,26 @@ def map_layers(result: MapResult) -> dict[str, Any]:
     ok = np.flatnonzero(result.ok_image)
     cam_lat, cam_lon, heading = images.lat, images.lon, images.heading_deg
     extra = None
-    if result.camera_shift_m is not None and result.heading_shift_deg is not None:
+    refined = result.camera_shift_m is not None and result.heading_shift_deg is not None
+    if refined or images.gps_lat is not None:
+        # Cameras where the map put them (track smoothing, then refinement), beside the
+        # GPS fixes as read.
+        n = len(images)
+        shift = result.camera_shift_m if refined else np.zeros((n, 2))
+        turn = result.heading_shift_deg if refined else np.zeros(n)
         east, north = frame.to_local(images.lat, images.lon)
-        cam_lat, cam_lon = frame.to_geo(np.atleast_1d(east) + result.camera_shift_m[:, 0],
-                                        np.atleast_1d(north) + result.camera_shift_m[:, 1])
+        cam_e, cam_n = np.atleast_1d(east) + shift[:, 0], np.atleast_1d(north) + shift[:, 1]
+        cam_lat, cam_lon = frame.to_geo(cam_e, cam_n)
         cam_lat, cam_lon = np.atleast_1d(cam_lat), np.atleast_1d(cam_lon)
-        heading = (images.heading_deg + result.heading_shift_deg) % 360.0
-        extra = {"gps_lat": images.lat[ok], "gps_lon": images.lon[ok],
+        heading = (images.heading_deg + turn) % 360.0
+        gps_lat = images.lat if images.gps_lat is None else images.gps_lat
+        gps_lon = images.lon if images.gps_lon is None else images.gps_lon
+        gps_e, gps_n = frame.to_local(gps_lat, gps_lon)
+        extra = {"gps_lat": gps_lat[ok], "gps_lon": gps_lon[ok],
                  "gps_heading": images.heading_deg[ok],
-                 "shift_m": np.hypot(*result.camera_shift_m[ok].T),
-                 "heading_shift_deg": result.heading_shift_deg[ok]}
+                 "shift_m": np.hypot(cam_e - np.atleast_1d(gps_e),
+                                     cam_n - np.atleast_1d(gps_n))[ok],
+                 "heading_shift_deg": turn[ok]}
     cameras = cameras_layer(cam_lat[ok], cam_lon[ok], heading[ok],
                             [images.ids[i] for i in ok], extra)
     has_obj = result.labels >= 0

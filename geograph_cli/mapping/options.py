@@ -27,10 +27,6 @@ WINDOW_EDGE_THRESHOLD = 0.25
 # Association rounds of a windows map, one process or torchrun (the second scores
 # geometry on the cameras refined after the first).
 DEFAULT_ASSOCIATION_ROUNDS = 2
-# --register left unset comes on at this --gps-sigma (metres): on four cities with GPS off
-# by 4-5 m, registration at --gps-sigma 4 or 5 raised F1@4 m in every one (means 0.41 ->
-# 0.51, 0.40 -> 0.52); told 4-5 m of a GPS good to 2 m it costs (README, Results).
-REGISTER_AUTO_GPS_SIGMA_M = 4.0
 
 
 # The settings that change the map; a resumed run must share them with the interrupted one.
@@ -38,7 +34,7 @@ RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
                    "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
                    "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
-                   "association_rounds", "register")
+                   "association_rounds", "register", "smooth_track")
 
 
 @dataclass(frozen=True)
@@ -70,8 +66,9 @@ class MapOptions:
     detection score alone). refine: cameras and objects adjusted together after
     association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
     heading_sigma_deg; register: round 1's geometry on cameras registered on each other
-    first (mapping.register; None: when gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M, see
-    registers). edges: where pair scores come from: 'gnn' (the model), 'geometry'
+    first (mapping.register, see registers); smooth_track: cameras' GPS fixes smoothed
+    along their drive (the image names' order) as they are read, before anything uses
+    them (mapping.track). edges: where pair scores come from: 'gnn' (the model), 'geometry'
     (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
     'max'. nested_overlap: a box covered this much (intersection over its area) by a
     higher-scoring box of its class in its image is dropped before association (1: none).
@@ -104,7 +101,8 @@ class MapOptions:
     edges: str = "mean"
     nested_overlap: float = 0.6
     association_rounds: int | None = None
-    register: bool | None = None
+    register: bool = False
+    smooth_track: bool = True
     gps_sigma_m: float = 2.0
     heading_sigma_deg: float = 2.0
     split: str | None = None
@@ -157,12 +155,9 @@ class MapOptions:
         return None
 
     def registers(self) -> bool:
-        """Whether round 1 scores geometry on registered cameras: register, or left None,
-        gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M; never where register_unused_reason
-        says it would change nothing."""
-        wanted = (self.gps_sigma_m >= REGISTER_AUTO_GPS_SIGMA_M if self.register is None
-                  else self.register)
-        return wanted and self.register_unused_reason() is None
+        """Whether round 1 scores geometry on registered cameras: register, unless
+        register_unused_reason says it would change nothing."""
+        return self.register and self.register_unused_reason() is None
 
     def rounds(self) -> int:
         """How many association rounds a map runs (one process or torchrun): 1 where
@@ -176,7 +171,7 @@ class MapOptions:
         """The options that change the result (not speed, input or output settings)."""
         data = {k: getattr(self, k) for k in RESULT_SETTINGS}
         data["classes"] = None if self.classes is None else list(self.classes)
-        data["register"] = self.registers()  # what the run does, left unset or not
+        data["register"] = self.registers()  # what the run does
         return data
 
 
@@ -197,6 +192,8 @@ class MapStats:
     capped: int = 0
     refine_moved_beyond_4sigma: int = 0
     camera_shift_m: float = float("nan")
+    smoothed: int = 0  # cameras moved onto their track (MapOptions.smooth_track)
+    smooth_shift_m: float = float("nan")  # their mean move, metres
     registered: int = 0  # cameras registered before association (MapOptions.register)
     register_shift_m: float = float("nan")  # their mean move, metres
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))

@@ -23,9 +23,10 @@ from geograph_cli.mapping.evidence import views_per_object
 from geograph_cli.mapping.localize import DetectionPlaces
 
 # Refined cameras that moved this share of --gps-sigma (RMS per axis) or more: the GPS is
-# likely worse than the prior lets them move. Measured at --gps-sigma 2: 0.48-0.84 on
-# nine cities with GPS errors of 1-2 m, 0.99-1.08 on five with 3-5 m (README, Results).
-GPS_HINT_SHARE = 0.95
+# likely worse than the prior lets them move. Measured at --gps-sigma 2 on track-smoothed
+# cameras: 0.41-0.72 on sixteen cities with GPS errors of 1-2.5 m, 0.73-1.02 on ten at
+# 3-6 m (README, Results).
+GPS_HINT_SHARE = 0.8
 
 
 def gps_sigma_hint(camera_shift_m: np.ndarray, sigma_gps_m: float) -> str | None:

@@ -55,6 +55,7 @@ from geograph_cli.mapping.tiled_refine import (
     refine_tiles,
 )
 from geograph_cli.mapping.tiles import Tile
+from geograph_cli.mapping.track import smoothed_images
 
 Issue = Callable[[str], None]
 
@@ -457,10 +458,26 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
         progress.issue(f"{item.path}: {item.reason}")
     require_images(inputs, src)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
+    images = track_smoothed(images, options, stats)
     stats.add_time("read", time.perf_counter() - t0)
+    smoothed = (f", {stats.smoothed} camera(s) smoothed along their track (moved "
+                f"{stats.smooth_shift_m:.2f} m on average)" if stats.smoothed else "")
     progress.end("read", f"{len(images)} image(s) in {len(inputs.scenes)} scene(s), "
-                         f"{len(inputs.skipped)} skipped")
+                         f"{len(inputs.skipped)} skipped{smoothed}")
     return MapSetup(loaded, options, keep_labels, inputs, images, stats, backend, dev)
+
+
+def track_smoothed(images: MapImages, options: MapOptions, stats: MapStats | None = None
+                   ) -> MapImages:
+    """The images the map works from: with options.smooth_track their GPS fixes smoothed
+    along their drives (mapping.track); stats gets how many moved and how far."""
+    if not options.smooth_track:
+        return images
+    images, track = smoothed_images(images, options.gps_sigma_m)
+    if stats is not None and track.smoothed.any():
+        stats.smoothed = int(track.smoothed.sum())
+        stats.smooth_shift_m = float(np.hypot(*track.shift_m[track.smoothed].T).mean())
+    return images
 
 
 def image_detector(setup: MapSetup, progress: MapProgress, stats: MapStats

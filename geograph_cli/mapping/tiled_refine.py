@@ -95,7 +95,9 @@ def _take_images(images: MapImages, idx: np.ndarray) -> MapImages:
     """The images idx (c,) of a map, in that order."""
     return MapImages([images.ids[i] for i in idx], [images.paths[i] for i in idx],
                      images.lat[idx], images.lon[idx], images.heading_deg[idx],
-                     images.height_m[idx], [images.cameras[i] for i in idx])
+                     images.height_m[idx], [images.cameras[i] for i in idx],
+                     None if images.gps_lat is None else images.gps_lat[idx],
+                     None if images.gps_lon is None else images.gps_lon[idx])
 
 
 def _lookup(keys: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

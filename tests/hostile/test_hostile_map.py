@@ -99,7 +99,8 @@ def test_huge_header_image_is_skipped_by_map(city, tmp_path, cli, monkeypatch) -
     assert victim.name in res.stderr and "image too large" in res.stderr
     assert "Traceback" not in res.stderr
     monkeypatch.setenv("COLUMNS", "200")  # the help text on one line, whatever the terminal
-    help_text = " ".join(cli("map", "--help").stdout.split())
+    # rich draws boxes: a wrapped description continues after the frame's bars.
+    help_text = " ".join(cli("map", "--help").stdout.replace("│", " ").split())
     assert "--max-pixels" in help_text and "100 Mpx" in help_text
 
 

@@ -166,13 +166,18 @@ def map_command(
     refine: bool = typer.Option(
         True, "--refine/--no-refine",
         help="Adjust camera positions and headings jointly with the objects they see."),
-    register: bool | None = typer.Option(
-        None, "--register/--no-register",
+    register: bool = typer.Option(
+        False, "--register/--no-register",
         help="Before association, move each camera to where its views best meet its "
-             "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). Default: on "
-             "when --gps-sigma is 4 m or more, for GPS errors of several metres (give them "
-             "as --gps-sigma / --heading-sigma); at 2 m it costs accuracy (README, "
-             "Results).", show_default=False),
+             "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). For GPS errors "
+             "of several metres on images not in drive order (no track to smooth): give "
+             "them as --gps-sigma / --heading-sigma. On drives, track smoothing does "
+             "better (README, Results)."),
+    smooth_track: bool = typer.Option(
+        True, "--smooth-track/--no-smooth-track",
+        help="Smooth the GPS fixes along each drive (images in the order of their names, "
+             "a straight line through every 5 consecutive cameras) before anything uses "
+             "them; images out of drive order are left as they are."),
     gps_sigma: float = typer.Option(
         2.0, "--gps-sigma", help="GPS error of a camera, metres per axis (refine, --register)."),
     heading_sigma: float = typer.Option(
@@ -231,7 +236,8 @@ def map_command(
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
-        association_rounds=association_rounds, register=register, gps_sigma_m=gps_sigma,
+        association_rounds=association_rounds, register=register,
+        smooth_track=smooth_track, gps_sigma_m=gps_sigma,
         heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
         command_line=command_line())
     why_one = options.one_round_reason()
@@ -291,5 +297,5 @@ def register(app: typer.Typer) -> None:
         epilog="Example: geograph map photos/ -o trees.gpkg  (the newest runs/*/best.pt; "
                "--model runs/r1 to choose)\n\n"
                "GPS off by several metres: geograph map photos/ -o trees.gpkg "
-               "--gps-sigma 5 --heading-sigma 5  (registers the cameras first)",
+               "--gps-sigma 5 --heading-sigma 5",
     )(map_command)

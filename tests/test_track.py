@@ -1,0 +1,136 @@
+"""Track smoothing of GPS fixes before association (mapping.track): known answers on
+straight and bent drives, noise reduction, gaps, images out of drive order, invariance,
+and the map option."""
+
+from __future__ import annotations
+
+import numpy as np
+
+from geograph_cli.geometry import LocalFrame
+from geograph_cli.mapping.detect import MapImages
+from geograph_cli.mapping.options import MapOptions
+from geograph_cli.mapping.run import track_smoothed
+from geograph_cli.mapping.track import (
+    TrackOptions,
+    natural_order,
+    smooth_tracks,
+    smoothed_images,
+)
+
+SIGMA_M = 2.0
+
+
+def _drive(n: int = 40, step_m: float = 10.0) -> np.ndarray:
+    """(n, 2) a camera every step_m metres east along y = 0."""
+    return np.stack([np.arange(n) * step_m, np.zeros(n)], axis=1)
+
+
+def _names(n: int) -> list[str]:
+    return [f"pano{i}" for i in range(n)]  # natural order, not string order, is the drive
+
+
+def test_names_sort_as_people_number_files() -> None:
+    names = ["img10.jpg", "img2.jpg", "img1.jpg", "a", "img2b.jpg"]
+    assert [names[i] for i in natural_order(names)] == [
+        "a", "img1.jpg", "img2.jpg", "img2b.jpg", "img10.jpg"]
+
+
+def test_exact_fixes_on_a_straight_drive_stay_put() -> None:
+    pos = _drive()
+    track = smooth_tracks(pos, _names(len(pos)), SIGMA_M)
+    assert track.smoothed.all()
+    np.testing.assert_allclose(track.shift_m, 0.0, atol=1e-9)
+
+
+def test_a_corner_keeps_its_shape() -> None:
+    # East for 12 cameras, then north: each camera has a one-sided window on a straight
+    # leg that fits its exact fix, so nothing moves, the corner camera included.
+    east = _drive(12)
+    north = np.stack([np.full(12, east[-1, 0]), np.arange(1, 13) * 10.0], axis=1)
+    pos = np.concatenate([east, north])
+    track = smooth_tracks(pos, _names(len(pos)), SIGMA_M)
+    np.testing.assert_allclose(track.shift_m, 0.0, atol=1e-9)
+
+
+def test_noisy_fixes_come_closer_to_the_drive() -> None:
+    truth = _drive(200)
+    errors = []
+    for seed in range(3):
+        gps = truth + np.random.default_rng(seed).normal(0.0, SIGMA_M, truth.shape)
+        track = smooth_tracks(gps, _names(len(gps)), SIGMA_M)
+        before = np.linalg.norm(gps - truth, axis=1).mean()
+        after = np.linalg.norm(gps + track.shift_m - truth, axis=1).mean()
+        errors.append(after / before)
+        assert track.smoothed.mean() > 0.95
+        assert np.linalg.norm(track.shift_m, axis=1).max() <= 4 * SIGMA_M
+    # Five fixes on a line (the centred window on a straight drive): the error about
+    # halves (1 / sqrt(5) for the estimate alone).
+    assert max(errors) < 0.6, errors
+
+
+def test_a_gap_ends_the_track() -> None:
+    # Two drives 500 m apart, named one after the other: the last camera of the first
+    # must not be pulled towards the second.
+    a = _drive(10)
+    b = _drive(10) + [500.0, 30.0]
+    track = smooth_tracks(np.concatenate([a, b]), _names(20), SIGMA_M)
+    np.testing.assert_allclose(track.shift_m, 0.0, atol=1e-9)
+
+
+def test_images_out_of_drive_order_are_left_alone() -> None:
+    rng = np.random.default_rng(7)
+    pos = _drive(60)[rng.permutation(60)]  # one street, names in no drive order
+    track = smooth_tracks(pos, _names(60), SIGMA_M)
+    assert not track.smoothed.any()
+    np.testing.assert_array_equal(track.shift_m, 0.0)
+    # A tight cluster in random order: whatever passes the guards moves little.
+    blob = rng.uniform(0.0, 30.0, size=(40, 2))
+    shift = smooth_tracks(blob, _names(40), SIGMA_M).shift_m
+    assert np.linalg.norm(shift, axis=1).max() <= TrackOptions().max_shift_sigmas * SIGMA_M
+
+
+def test_a_rigid_shift_of_the_fixes_shifts_nothing_else() -> None:
+    gps = _drive(30) + np.random.default_rng(1).normal(0.0, SIGMA_M, (30, 2))
+    one = smooth_tracks(gps, _names(30), SIGMA_M)
+    other = smooth_tracks(gps + [1234.5, -678.9], _names(30), SIGMA_M)
+    np.testing.assert_allclose(one.shift_m, other.shift_m, atol=1e-6)
+    np.testing.assert_array_equal(one.smoothed, other.smoothed)
+
+
+def test_too_few_cameras_are_left_alone() -> None:
+    track = smooth_tracks(_drive(3), _names(3), SIGMA_M)
+    assert not track.smoothed.any()
+
+
+def _images(pos: np.ndarray) -> MapImages:
+    frame = LocalFrame(34.1478, -118.1445)
+    lat, lon = frame.to_geo(pos[:, 0], pos[:, 1])
+    m = len(pos)
+    return MapImages(_names(m), [None] * m, np.asarray(lat), np.asarray(lon), np.zeros(m),
+                     np.full(m, 3.0), [{"kind": "equirectangular", "width": 64,
+                                        "height": 32}] * m)
+
+
+def test_smoothed_images_keep_the_fixes_and_move_by_the_shifts() -> None:
+    gps = _drive(30) + np.random.default_rng(2).normal(0.0, SIGMA_M, (30, 2))
+    images = _images(gps)
+    moved, track = smoothed_images(images, SIGMA_M)
+    np.testing.assert_array_equal(moved.gps_lat, images.lat)
+    np.testing.assert_array_equal(moved.gps_lon, images.lon)
+    frame = LocalFrame.around(images.lat, images.lon)
+    before = np.stack(frame.to_local(images.lat, images.lon), axis=1)
+    after = np.stack(frame.to_local(moved.lat, moved.lon), axis=1)
+    np.testing.assert_allclose(after - before, track.shift_m, atol=1e-3)
+    # Smoothing what was smoothed keeps the fixes as first read.
+    again, _ = smoothed_images(moved, SIGMA_M)
+    np.testing.assert_array_equal(again.gps_lat, images.lat)
+
+
+def test_the_map_option_turns_it_off_and_is_part_of_the_result() -> None:
+    gps = _drive(30) + np.random.default_rng(3).normal(0.0, SIGMA_M, (30, 2))
+    images = _images(gps)
+    assert track_smoothed(images, MapOptions(smooth_track=False)) is images
+    on = track_smoothed(images, MapOptions())
+    assert on.gps_lat is not None and not np.array_equal(on.lat, images.lat)
+    assert MapOptions().fingerprint()["smooth_track"] is True
+    assert MapOptions(smooth_track=False).fingerprint() != MapOptions().fingerprint()
