@@ -23,6 +23,7 @@ import argparse
 import json
 import subprocess
 import sys
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -31,6 +32,7 @@ from map_sweep import detect_once, map_variant, score_objects
 
 from geograph_cli.data.index import PreparedDataset
 from geograph_cli.evaluation.map import truth_objects
+from geograph_cli.mapping.detect import MapImages
 from geograph_cli.model.reference import REFERENCE_MODEL
 
 # name -> `geograph synth` arguments. The first four tuned the defaults of this session;
@@ -120,6 +122,12 @@ def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
     return data
 
 
+def random_names(images: MapImages) -> MapImages:
+    """The images under random hexadecimal names (seeded by their number)."""
+    rng = np.random.default_rng(len(images.ids))
+    return replace(images, ids=[f"{rng.integers(1 << 40):010x}" for _ in images.ids])
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--work", type=Path, required=True, help="folder for cities and caches")
@@ -129,6 +137,9 @@ def main() -> None:
     ap.add_argument("--set", choices=tuple(CITY_SETS), default="fresh",
                     help="fresh: the eleven cities; noisy: four at GPS 4-5 m; noisy2: four "
                          "more at 4-6 m; check: eight at 1.5-3 m (the last two: session 7)")
+    ap.add_argument("--shuffle-names", action="store_true",
+                    help="give the images random names (no drive order in them), so track "
+                         "smoothing rebuilds the drives from the GPS")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     args.work.mkdir(parents=True, exist_ok=True)
@@ -137,8 +148,10 @@ def main() -> None:
     for name, synth_args in CITY_SETS[args.set].items():
         data = prepared_city(args.work, name, synth_args)
         cache = args.work / f"{name.split()[0]}_detections.pkl"
-        cities.append((name, detect_once(args.model, data, None, cache),
-                       truth_objects(PreparedDataset.open(data), None)))
+        detected = detect_once(args.model, data, None, cache)
+        if args.shuffle_names:
+            detected = (*detected[:2], random_names(detected[2]), *detected[3:])
+        cities.append((name, detected, truth_objects(PreparedDataset.open(data), None)))
     print("| variant | city | objects per true | P/R/F1 @2 m | P/R/F1 @4 m | AP@4 m | MAE m |")
     print("|---|---|---|---|---|---|---|")
     for vname, fields in variants.items():

@@ -12,6 +12,7 @@ from geograph_cli.mapping.options import MapOptions
 from geograph_cli.mapping.run import track_smoothed
 from geograph_cli.mapping.track import (
     TrackOptions,
+    gps_drives,
     natural_order,
     smooth_tracks,
     smoothed_images,
@@ -77,16 +78,40 @@ def test_a_gap_ends_the_track() -> None:
     np.testing.assert_allclose(track.shift_m, 0.0, atol=1e-9)
 
 
-def test_images_out_of_drive_order_are_left_alone() -> None:
+def test_images_out_of_drive_order_are_put_in_order_by_their_gps() -> None:
     rng = np.random.default_rng(7)
-    pos = _drive(60)[rng.permutation(60)]  # one street, names in no drive order
-    track = smooth_tracks(pos, _names(60), SIGMA_M)
-    assert not track.smoothed.any()
-    np.testing.assert_array_equal(track.shift_m, 0.0)
+    truth = _drive(120)
+    shuffle = rng.permutation(120)
+    gps = (truth + rng.normal(0.0, SIGMA_M, truth.shape))[shuffle]
+    track = smooth_tracks(gps, _names(120), SIGMA_M)  # names in no drive order
+    assert not track.by_names and track.smoothed.mean() > 0.9
+    named = smooth_tracks(gps[np.argsort(shuffle)], _names(120), SIGMA_M)
+    assert named.by_names
+    after = np.linalg.norm(gps + track.shift_m - truth[shuffle], axis=1).mean()
+    before = np.linalg.norm(gps - truth[shuffle], axis=1).mean()
+    assert after < 0.7 * before
     # A tight cluster in random order: whatever passes the guards moves little.
     blob = rng.uniform(0.0, 30.0, size=(40, 2))
     shift = smooth_tracks(blob, _names(40), SIGMA_M).shift_m
     assert np.linalg.norm(shift, axis=1).max() <= TrackOptions().max_shift_sigmas * SIGMA_M
+
+
+def test_drives_from_the_gps_follow_each_street_and_turn_corners() -> None:
+    rng = np.random.default_rng(4)
+    a = _drive(15)
+    b = _drive(15) + [0.0, 40.0]  # a parallel street 40 m away: never joined
+    corner = np.concatenate([_drive(8) + [0.0, 200.0],
+                             np.stack([np.full(8, 70.0), 210.0 + np.arange(8) * 10.0], 1)])
+    pos = np.concatenate([a, b, corner])
+    shuffle = rng.permutation(len(pos))
+    drives = gps_drives(pos[shuffle], 25.0)
+    found = sorted(sorted(shuffle[d].tolist()) for d in drives)
+    # The right-angle corner (its camera's neighbours 90 degrees apart, not opposite)
+    # ends a path; its two legs are joined again at their ends.
+    assert found == [list(range(0, 15)), list(range(15, 30)), list(range(30, 46))]
+    for d in drives:  # each walked end to end: consecutive cameras 10 m apart
+        steps = np.linalg.norm(np.diff(pos[shuffle[d]], axis=0), axis=1)
+        np.testing.assert_allclose(steps, 10.0, atol=1e-9)
 
 
 def test_a_rigid_shift_of_the_fixes_shifts_nothing_else() -> None:

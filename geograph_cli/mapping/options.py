@@ -194,6 +194,7 @@ class MapStats:
     camera_shift_m: float = float("nan")
     smoothed: int = 0  # cameras moved onto their track (MapOptions.smooth_track)
     smooth_shift_m: float = float("nan")  # their mean move, metres
+    smooth_by_names: bool = True  # the drive order came from the image names (else GPS)
     registered: int = 0  # cameras registered before association (MapOptions.register)
     register_shift_m: float = float("nan")  # their mean move, metres
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))

@@ -460,8 +460,10 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     images = track_smoothed(images, options, stats)
     stats.add_time("read", time.perf_counter() - t0)
-    smoothed = (f", {stats.smoothed} camera(s) smoothed along their track (moved "
-                f"{stats.smooth_shift_m:.2f} m on average)" if stats.smoothed else "")
+    order = "the image names" if stats.smooth_by_names else "their GPS"
+    smoothed = (f", {stats.smoothed} camera(s) smoothed along their track (drive order "
+                f"from {order}; moved {stats.smooth_shift_m:.2f} m on average)"
+                if stats.smoothed else "")
     progress.end("read", f"{len(images)} image(s) in {len(inputs.scenes)} scene(s), "
                          f"{len(inputs.skipped)} skipped{smoothed}")
     return MapSetup(loaded, options, keep_labels, inputs, images, stats, backend, dev)
@@ -477,6 +479,7 @@ def track_smoothed(images: MapImages, options: MapOptions, stats: MapStats | Non
     if stats is not None and track.smoothed.any():
         stats.smoothed = int(track.smoothed.sum())
         stats.smooth_shift_m = float(np.hypot(*track.shift_m[track.smoothed].T).mean())
+        stats.smooth_by_names = track.by_names
     return images
 
 

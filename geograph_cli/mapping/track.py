@@ -6,14 +6,19 @@ camera to the next that a straight line through a few consecutive fixes lies clo
 the true path than each fix. Association needs above all the cameras' positions relative
 to their neighbours, and those improve most (neighbours share their fit).
 
-Each camera, in the natural order of the image names, gets the least-squares line
+The drive order is the natural order of the image names when they are one (most steps
+between consecutive names under max_step_m), else it is rebuilt from the GPS alone:
+each camera is linked to its nearest camera and to the nearest one on its other side
+(more than 120 degrees away), links both cameras make are kept, and the resulting paths,
+joined end to end where their ends are near (a corner breaks a path), are the drives
+(gps_drives). Each camera, in drive order, gets the least-squares line
 through a window of 2 * half_window + 1 consecutive cameras (centred on it, or ending or
 starting at it: the one whose squared miss times the fit's noise at the camera is least,
 so a straight street takes the centred window and a corner a one-sided one and keeps its
 shape), and its position on that line replaces its GPS fix. A window is only used where
 it looks like a piece of track: no GPS step in it longer than max_step_m (a gap, another
 drive), and the line missing its cameras by at most max_residual_sigmas GPS sigmas RMS
-per axis (images not in drive order give far larger misses); and no camera moves more
+per axis (fixes that are not a drive miss by far more); and no camera moves more
 than max_shift_sigmas GPS sigmas. Cameras without such a window keep their fix.
 
 Positions are (east, north) metres in the map frame.
@@ -26,6 +31,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.mapping.detect import MapImages
@@ -49,10 +55,12 @@ class TrackOptions:
 @dataclass
 class TrackSmoothing:
     """shift_m (M, 2): smoothed minus GPS position per camera, metres (0 where kept);
-    smoothed (M,) bool: the camera moved onto a track line."""
+    smoothed (M,) bool: the camera moved onto a track line; by_names: the drive order
+    came from the image names (else from the GPS, gps_drives)."""
 
     shift_m: np.ndarray
     smoothed: np.ndarray
+    by_names: bool = True
 
 
 def natural_order(names: Sequence[str]) -> np.ndarray:
@@ -61,6 +69,113 @@ def natural_order(names: Sequence[str]) -> np.ndarray:
         return [(0, int(part)) if part.isdigit() else (1, part)
                 for part in re.split(r"(\d+)", name) if part]
     return np.array(sorted(range(len(names)), key=lambda i: key(names[i])), dtype=np.int64)
+
+
+def gps_drives(pos_m: np.ndarray, max_step_m: float, neighbours: int = 8
+               ) -> list[np.ndarray]:
+    """Drives rebuilt from camera positions (M, 2) metres alone: each camera linked to its
+    nearest camera within max_step_m and to the nearest one on its other side (more than
+    120 degrees from the first), only links both ends make kept; the paths of that graph
+    (every camera has at most two links), each an index array in drive order. A closed
+    loop is cut where its walk started; a camera with no link is a path of one."""
+    pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
+    m = len(pos)
+    if m == 0:
+        return []
+    dist, idx = cKDTree(pos).query(pos, k=min(neighbours + 1, m),
+                                   distance_upper_bound=max_step_m)
+    dist, idx = np.atleast_2d(dist)[:, 1:], np.atleast_2d(idx)[:, 1:]
+    found = np.isfinite(dist) & (idx < m)
+    first = np.where(found[:, 0], idx[:, 0], -1)
+    second = np.full(m, -1)
+    for i in np.flatnonzero(first >= 0):
+        toward = pos[first[i]] - pos[i]
+        for d, j in zip(dist[i, 1:], idx[i, 1:], strict=True):
+            if not np.isfinite(d) or j >= m:
+                break
+            if (pos[j] - pos[i]) @ toward <= -0.5 * d * np.linalg.norm(toward):
+                second[i] = j
+                break
+    links = [{int(j) for j in (first[i], second[i]) if j >= 0} for i in range(m)]
+    adjacent = [[j for j in links[i] if i in links[j]] for i in range(m)]
+    seen = np.zeros(m, dtype=bool)
+    drives = []
+    ends = [i for i in range(m) if len(adjacent[i]) <= 1]
+    for start in ends + list(range(m)):  # paths from their ends, then what is left: loops
+        if seen[start]:
+            continue
+        path, prev, cur = [start], -1, start
+        seen[start] = True
+        while True:
+            nxt = [j for j in adjacent[cur] if j != prev and not seen[j]]
+            if not nxt:
+                break
+            prev, cur = cur, nxt[0]
+            seen[cur] = True
+            path.append(cur)
+        drives.append(np.array(path, dtype=np.int64))
+    return _joined_at_ends(drives, pos, max_step_m)
+
+
+def _joined_at_ends(drives: list[np.ndarray], pos: np.ndarray, max_step_m: float
+                    ) -> list[np.ndarray]:
+    """Drives whose ends lie within max_step_m joined end to end, nearest pairs first
+    (a corner, where a camera's two neighbours are not on opposite sides, ends a path:
+    this puts the two legs back together); no drive is joined into a loop."""
+    if len(drives) < 2:
+        return drives
+    ends = np.array([[k, side] for k in range(len(drives)) for side in (0, 1)])
+    end_pos = np.array([pos[drives[k][0 if side == 0 else -1]] for k, side in ends])
+    pairs = cKDTree(end_pos).query_pairs(max_step_m, output_type="ndarray")
+    pairs = pairs[ends[pairs[:, 0], 0] != ends[pairs[:, 1], 0]]
+    gap = np.linalg.norm(end_pos[pairs[:, 0]] - end_pos[pairs[:, 1]], axis=1)
+    root = np.arange(len(drives))
+
+    def find(k: int) -> int:
+        while root[k] != k:
+            root[k] = root[root[k]]
+            k = root[k]
+        return int(k)
+
+    partner = np.full(len(ends), -1)
+    for a, b in pairs[np.argsort(gap, kind="stable")]:
+        ka, kb = ends[a, 0], ends[b, 0]
+        if partner[a] >= 0 or partner[b] >= 0 or find(ka) == find(kb):
+            continue
+        partner[a], partner[b] = b, a
+        root[find(ka)] = find(kb)
+    joined, used = [], np.zeros(len(drives), dtype=bool)
+    for k in range(len(drives)):
+        if used[k] or (partner[2 * k] >= 0 and partner[2 * k + 1] >= 0):
+            continue  # start every chain of drives at a drive with a free end
+        start_side = 0 if partner[2 * k] < 0 else 1
+        parts, cur, entry = [], k, start_side
+        while True:
+            used[cur] = True
+            parts.append(drives[cur] if entry == 0 else drives[cur][::-1])
+            out_end = 2 * cur + (1 - entry)
+            nxt = partner[out_end]
+            if nxt < 0:
+                break
+            cur, entry = int(ends[nxt, 0]), int(ends[nxt, 1])
+        joined.append(np.concatenate(parts))
+    return joined
+
+
+def drive_order(pos_m: np.ndarray, names: Sequence[str], max_step_m: float
+                ) -> tuple[np.ndarray, np.ndarray, bool]:
+    """The cameras (M, 2) metres in drive order: indices (M,), a drive number per place
+    in that order (M,), and whether the image names gave it (module notes)."""
+    pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
+    order = natural_order(names)
+    steps = np.linalg.norm(np.diff(pos[order], axis=0), axis=1)
+    if len(steps) and np.mean(steps <= max_step_m) >= 0.5:
+        return order, np.concatenate([[0], np.cumsum(steps > max_step_m)]), True
+    drives = gps_drives(pos, max_step_m)
+    order = np.concatenate(drives) if drives else np.zeros(0, dtype=np.int64)
+    segment = np.concatenate([np.full(len(d), k) for k, d in enumerate(drives)]) \
+        if drives else np.zeros(0, dtype=np.int64)
+    return order, segment, False
 
 
 def _window_fits(values: np.ndarray, segment: np.ndarray, offsets: np.ndarray,
@@ -117,8 +232,9 @@ def _smooth_series(values: np.ndarray, segment: np.ndarray, sigma: float,
 
 def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
                   options: TrackOptions | None = None) -> TrackSmoothing:
-    """Cameras' GPS positions (M, 2) metres, image names (M,) giving the drive order, and
-    the GPS sigma per axis -> the shift of each camera onto its track (module notes)."""
+    """Cameras' GPS positions (M, 2) metres, image names (M,) (their order, if it is a
+    drive's), and the GPS sigma per axis -> the shift of each camera onto its track
+    (module notes)."""
     options = options or TrackOptions()
     pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
     m = len(pos)
@@ -126,14 +242,12 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     smoothed = np.zeros(m, dtype=bool)
     if m < max(options.min_points, 3) or options.half_window < 1:
         return TrackSmoothing(shift, smoothed)
-    order = natural_order(names)
+    order, segment, by_names = drive_order(pos, names, options.max_step_m)
     track = pos[order]
-    steps = np.linalg.norm(np.diff(track, axis=0), axis=1)
-    segment = np.concatenate([[0], np.cumsum(steps > options.max_step_m)])
     fit, done = _smooth_series(track, segment, sigma_gps_m, options)
     shift[order] = fit - track
     smoothed[order] = done
-    return TrackSmoothing(shift, smoothed)
+    return TrackSmoothing(shift, smoothed, by_names)
 
 
 def smoothed_images(images: MapImages, sigma_gps_m: float,

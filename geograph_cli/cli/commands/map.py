@@ -175,11 +175,12 @@ def map_command(
              "better (README, Results)."),
     smooth_track: bool = typer.Option(
         True, "--smooth-track/--no-smooth-track",
-        help="Smooth the GPS fixes along each drive (images in the order of their names, "
-             "a straight line through every 5 consecutive cameras) before anything uses "
-             "them; images out of drive order are left as they are."),
+        help="Smooth the GPS fixes along each drive (a straight line through every 5 "
+             "consecutive cameras) before anything uses them; the drive order is the "
+             "images' names where they are one, else rebuilt from the GPS."),
     gps_sigma: float = typer.Option(
-        2.0, "--gps-sigma", help="GPS error of a camera, metres per axis (refine, --register)."),
+        2.0, "--gps-sigma",
+        help="GPS error of a camera, metres per axis (track smoothing, refine, --register)."),
     heading_sigma: float = typer.Option(
         2.0, "--heading-sigma", help="Compass error of a camera, degrees (refine, --register)."),
     object_score: ObjectScore = typer.Option(
