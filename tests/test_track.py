@@ -159,3 +159,16 @@ def test_the_map_option_turns_it_off_and_is_part_of_the_result() -> None:
     assert on.gps_lat is not None and not np.array_equal(on.lat, images.lat)
     assert MapOptions().fingerprint()["smooth_track"] is True
     assert MapOptions(smooth_track=False).fingerprint() != MapOptions().fingerprint()
+
+
+def test_drives_photographed_far_apart_are_still_drives() -> None:
+    truth = _drive(60, step_m=30.0)  # a camera every 30 m: steps over the 25 m default
+    gps = truth + np.random.default_rng(5).normal(0.0, SIGMA_M, truth.shape)
+    track = smooth_tracks(gps, _names(60), SIGMA_M)
+    assert track.by_names and track.smoothed.mean() > 0.9
+    after = np.linalg.norm(gps + track.shift_m - truth, axis=1).mean()
+    assert after < 0.7 * np.linalg.norm(gps - truth, axis=1).mean()
+    # Two such drives 500 m apart are still two.
+    a, b = _drive(10, 30.0), _drive(10, 30.0) + [2000.0, 500.0]
+    both = smooth_tracks(np.concatenate([a, b]), _names(20), SIGMA_M)
+    np.testing.assert_allclose(both.shift_m, 0.0, atol=1e-9)

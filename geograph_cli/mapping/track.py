@@ -41,13 +41,16 @@ from geograph_cli.mapping.detect import MapImages
 class TrackOptions:
     """half_window: cameras on each side of a centred window (every window holds
     2 * half_window + 1, fewer at a track's ends); min_points: the fewest cameras a line
-    is fitted to; max_step_m: a longer GPS step between consecutive cameras ends a track;
+    is fitted to; max_step_m: a longer GPS step between consecutive cameras ends a track
+    (or step_spacings times the cameras' median spacing, where that is longer: drives
+    photographed every 20-30 m);
     max_residual_sigmas: the largest RMS miss per axis of a window's line, in GPS sigmas;
     max_shift_sigmas: the longest move of a camera, in GPS sigmas."""
 
     half_window: int = 2
     min_points: int = 4
     max_step_m: float = 25.0
+    step_spacings: float = 2.5
     max_residual_sigmas: float = 3.0
     max_shift_sigmas: float = 4.0
 
@@ -162,6 +165,16 @@ def _joined_at_ends(drives: list[np.ndarray], pos: np.ndarray, max_step_m: float
     return joined
 
 
+def longest_step_m(pos_m: np.ndarray, options: TrackOptions) -> float:
+    """The longest step between consecutive cameras of one drive, metres: max_step_m, or
+    step_spacings times the median distance from a camera to its nearest one if longer."""
+    pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
+    if len(pos) < 2:
+        return options.max_step_m
+    nearest = cKDTree(pos).query(pos, k=2)[0][:, 1]
+    return max(options.max_step_m, options.step_spacings * float(np.median(nearest)))
+
+
 def drive_order(pos_m: np.ndarray, names: Sequence[str], max_step_m: float
                 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """The cameras (M, 2) metres in drive order: indices (M,), a drive number per place
@@ -242,7 +255,7 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     smoothed = np.zeros(m, dtype=bool)
     if m < max(options.min_points, 3) or options.half_window < 1:
         return TrackSmoothing(shift, smoothed)
-    order, segment, by_names = drive_order(pos, names, options.max_step_m)
+    order, segment, by_names = drive_order(pos, names, longest_step_m(pos, options))
     track = pos[order]
     fit, done = _smooth_series(track, segment, sigma_gps_m, options)
     shift[order] = fit - track
