@@ -172,3 +172,15 @@ def test_drives_photographed_far_apart_are_still_drives() -> None:
     a, b = _drive(10, 30.0), _drive(10, 30.0) + [2000.0, 500.0]
     both = smooth_tracks(np.concatenate([a, b]), _names(20), SIGMA_M)
     np.testing.assert_allclose(both.shift_m, 0.0, atol=1e-9)
+
+
+def test_cameras_sharing_one_fix_move_together() -> None:
+    # A rig of two cameras (front, back) on one GPS: each fix twice in a row. They are one
+    # place on the drive, not two a step apart.
+    gps = _drive(30) + np.random.default_rng(6).normal(0.0, SIGMA_M, (30, 2))
+    single = smooth_tracks(gps, _names(30), SIGMA_M)
+    rig = np.repeat(gps, 2, axis=0)
+    names = [f"pano{i // 2}_{'back' if i % 2 else 'front'}" for i in range(60)]
+    both = smooth_tracks(rig, names, SIGMA_M)
+    np.testing.assert_allclose(both.shift_m[0::2], single.shift_m, atol=1e-9)
+    np.testing.assert_allclose(both.shift_m[1::2], single.shift_m, atol=1e-9)

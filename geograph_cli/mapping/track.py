@@ -19,7 +19,8 @@ shape), and its position on that line replaces its GPS fix. A window is only use
 it looks like a piece of track: no GPS step in it longer than max_step_m (a gap, another
 drive), and the line missing its cameras by at most max_residual_sigmas GPS sigmas RMS
 per axis (fixes that are not a drive miss by far more); and no camera moves more
-than max_shift_sigmas GPS sigmas. Cameras without such a window keep their fix.
+than max_shift_sigmas GPS sigmas. Cameras without such a window keep their fix; cameras
+that share one fix (a rig on one GPS) are smoothed as one.
 
 Positions are (east, north) metres in the map frame.
 """
@@ -251,16 +252,33 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     options = options or TrackOptions()
     pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
     m = len(pos)
-    shift = np.zeros((m, 2))
-    smoothed = np.zeros(m, dtype=bool)
-    if m < max(options.min_points, 3) or options.half_window < 1:
-        return TrackSmoothing(shift, smoothed)
-    order, segment, by_names = drive_order(pos, names, longest_step_m(pos, options))
-    track = pos[order]
-    fit, done = _smooth_series(track, segment, sigma_gps_m, options)
-    shift[order] = fit - track
-    smoothed[order] = done
-    return TrackSmoothing(shift, smoothed, by_names)
+    if m == 0:
+        return TrackSmoothing(np.zeros((0, 2)), np.zeros(0, dtype=bool))
+    # Cameras that share one fix (a rig's cameras, one GPS) are one place on the drive:
+    # smoothed as one station, named by the first of its images.
+    _, first, station = np.unique(np.round(pos / 0.01), axis=0, return_index=True,
+                                  return_inverse=True)
+    station = station.reshape(-1)
+    names = list(names)
+    ordered = natural_order(names)
+    rank = np.empty(m, dtype=np.int64)
+    rank[ordered] = np.arange(m)
+    lead = np.full(len(first), m)
+    np.minimum.at(lead, station, rank)  # each station's first image in name order
+    st_pos = pos[first]
+    st_names = [names[i] for i in ordered[lead]]
+    n = len(st_pos)
+    shift = np.zeros((n, 2))
+    smoothed = np.zeros(n, dtype=bool)
+    by_names = True
+    if n >= max(options.min_points, 3) and options.half_window >= 1:
+        order, segment, by_names = drive_order(st_pos, st_names,
+                                               longest_step_m(st_pos, options))
+        track = st_pos[order]
+        fit, done = _smooth_series(track, segment, sigma_gps_m, options)
+        shift[order] = fit - track
+        smoothed[order] = done
+    return TrackSmoothing(shift[station], smoothed[station], by_names)
 
 
 def smoothed_images(images: MapImages, sigma_gps_m: float,
