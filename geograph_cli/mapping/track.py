@@ -205,22 +205,18 @@ def _window_fits(values: np.ndarray, segment: np.ndarray, offsets: np.ndarray,
     idx = np.clip(idx, 0, m - 1)
     w = (inside & (segment[idx] == segment[:, None])).astype(float)  # (M, n)
     count = w.sum(axis=1)
-    enough = count >= min_points
-    count = np.maximum(count, 1.0)
+    enough = count >= max(min_points, 3)
     pts = values[idx]  # (M, n, d)
-    t = np.broadcast_to(offsets.astype(float), w.shape)
-    t_mean = (w * t).sum(axis=1) / count
-    dt = (t - t_mean[:, None]) * w
-    p_mean = np.einsum("mn,mnd->md", w, pts) / count[:, None]
-    stt = np.maximum((dt * dt).sum(axis=1), 1e-12)
-    slope = np.einsum("mn,mnd->md", dt, pts) / stt[:, None]
-    at_k = p_mean - slope * t_mean[:, None]  # the line at offset 0, the camera itself
-    miss = (pts - (p_mean[:, None, :] + slope[:, None, :]
-                   * (t - t_mean[:, None])[:, :, None])) * w[:, :, None]
+    design = np.stack([np.ones(len(offsets)), offsets.astype(float)], axis=1)  # (n, 2)
+    normal = np.einsum("mn,ni,nj->mij", w, design, design)
+    normal[~enough] = np.eye(2)  # never used; keeps the inverse regular
+    inverse = np.linalg.inv(normal)
+    coef = np.einsum("mij,mn,nj,mnd->mid", inverse, w, design, pts)  # (M, 2, d)
+    at_k = coef[:, 0, :]  # the line at offset 0, the camera itself
+    miss = (pts - np.einsum("nj,mjd->mnd", design, coef)) * w[:, :, None]
     dof = np.maximum(d * (count - 2.0), 1.0)
     rms = np.sqrt(np.sum(miss ** 2, axis=(1, 2)) / dof)
-    leverage = 1.0 / count + t_mean ** 2 / stt
-    return at_k, rms, leverage, enough
+    return at_k, rms, inverse[:, 0, 0], enough
 
 
 def _smooth_series(values: np.ndarray, segment: np.ndarray, sigma: float,
@@ -232,7 +228,7 @@ def _smooth_series(values: np.ndarray, segment: np.ndarray, sigma: float,
     fit = values.copy()
     for offsets in (np.arange(-h, h + 1), np.arange(-2 * h, 1), np.arange(0, 2 * h + 1)):
         at_k, rms, leverage, usable = _window_fits(values, segment, offsets,
-                                                   max(options.min_points, 3))
+                                                   options.min_points)
         moved = np.linalg.norm(at_k - values, axis=1)
         # The window whose estimate errs least: its misses (a corner inflates them) times
         # how much the fit's noise reaches the camera (least at the window's middle).
