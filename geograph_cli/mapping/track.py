@@ -176,12 +176,13 @@ def longest_step_m(pos_m: np.ndarray, options: TrackOptions) -> float:
     return max(options.max_step_m, options.step_spacings * float(np.median(nearest)))
 
 
-def drive_order(pos_m: np.ndarray, names: Sequence[str], max_step_m: float
+def drive_order(pos_m: np.ndarray, name_order: np.ndarray, max_step_m: float
                 ) -> tuple[np.ndarray, np.ndarray, bool]:
     """The cameras (M, 2) metres in drive order: indices (M,), a drive number per place
-    in that order (M,), and whether the image names gave it (module notes)."""
+    in that order (M,), and whether the image names gave it; name_order (M,) the cameras
+    in the natural order of their names (module notes)."""
     pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
-    order = natural_order(names)
+    order = np.asarray(name_order, dtype=np.int64)
     steps = np.linalg.norm(np.diff(pos[order], axis=0), axis=1)
     if len(steps) and np.mean(steps <= max_step_m) >= 0.5:
         return order, np.concatenate([[0], np.cumsum(steps > max_step_m)]), True
@@ -211,7 +212,8 @@ def _window_fits(values: np.ndarray, segment: np.ndarray, offsets: np.ndarray,
     normal = np.einsum("mn,ni,nj->mij", w, design, design)
     normal[~enough] = np.eye(2)  # never used; keeps the inverse regular
     inverse = np.linalg.inv(normal)
-    coef = np.einsum("mij,mn,nj,mnd->mid", inverse, w, design, pts)  # (M, 2, d)
+    moments = np.einsum("mn,nj,mnd->mjd", w, design, pts)  # design' W values, (M, 2, d)
+    coef = inverse @ moments  # (M, 2, d)
     at_k = coef[:, 0, :]  # the line at offset 0, the camera itself
     miss = (pts - np.einsum("nj,mjd->mnd", design, coef)) * w[:, :, None]
     dof = np.maximum(d * (count - 2.0), 1.0)
@@ -262,13 +264,12 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     lead = np.full(len(first), m)
     np.minimum.at(lead, station, rank)  # each station's first image in name order
     st_pos = pos[first]
-    st_names = [names[i] for i in ordered[lead]]
     n = len(st_pos)
     shift = np.zeros((n, 2))
     smoothed = np.zeros(n, dtype=bool)
     by_names = True
     if n >= max(options.min_points, 3) and options.half_window >= 1:
-        order, segment, by_names = drive_order(st_pos, st_names,
+        order, segment, by_names = drive_order(st_pos, np.argsort(lead),
                                                longest_step_m(st_pos, options))
         track = st_pos[order]
         fit, done = _smooth_series(track, segment, sigma_gps_m, options)
