@@ -177,7 +177,8 @@ def map_command(
         True, "--smooth-track/--no-smooth-track",
         help="Smooth the GPS fixes along each drive (a straight line through every 5 "
              "consecutive cameras) before anything uses them; the drive order is the "
-             "images' names where they are one, else rebuilt from the GPS."),
+             "images' names where they are one, else rebuilt from the GPS. Turn it off for "
+             "positions already good to a metre (surveyed, Street View)."),
     gps_sigma: float = typer.Option(
         2.0, "--gps-sigma",
         help="GPS error of a camera, metres per axis (track smoothing, refine, --register)."),
