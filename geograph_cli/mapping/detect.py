@@ -54,6 +54,11 @@ class MapImages:
     def __len__(self) -> int:
         return len(self.ids)
 
+    def fixes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lat, lon) (M,) each: the GPS fixes as read, smoothed or not."""
+        return (self.lat if self.gps_lat is None else self.gps_lat,
+                self.lon if self.gps_lon is None else self.gps_lon)
+
     @classmethod
     def from_records(cls, records: Sequence[CameraRecord], paths: Sequence[Path],
                      input_hw: tuple[int, int]) -> MapImages:

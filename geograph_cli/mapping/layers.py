@@ -55,8 +55,7 @@ def map_layers(result: MapResult) -> dict[str, Any]:
         cam_lat, cam_lon = frame.to_geo(cam_e, cam_n)
         cam_lat, cam_lon = np.atleast_1d(cam_lat), np.atleast_1d(cam_lon)
         heading = (images.heading_deg + turn) % 360.0
-        gps_lat = images.lat if images.gps_lat is None else images.gps_lat
-        gps_lon = images.lon if images.gps_lon is None else images.gps_lon
+        gps_lat, gps_lon = images.fixes()
         gps_e, gps_n = frame.to_local(gps_lat, gps_lon)
         extra = {"gps_lat": gps_lat[ok], "gps_lon": gps_lon[ok],
                  "gps_heading": images.heading_deg[ok],

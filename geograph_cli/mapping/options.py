@@ -67,11 +67,12 @@ class MapOptions:
     association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
     heading_sigma_deg; register: round 1's geometry on cameras registered on each other
     first (mapping.register, see registers); smooth_track: cameras' GPS fixes smoothed
-    along their drive (the image names' order) as they are read, before anything uses
-    them (mapping.track). edges: where pair scores come from: 'gnn' (the model), 'geometry'
-    (per-view positions alone, mapping.associate.GeometryEdgeScorer), or their 'mean' or
-    'max'. nested_overlap: a box covered this much (intersection over its area) by a
-    higher-scoring box of its class in its image is dropped before association (1: none).
+    along their drive (the image names' order where that is one, else an order rebuilt
+    from the GPS) as they are read, before anything uses them (mapping.track). edges:
+    where pair scores come from: 'gnn' (the model), 'geometry' (per-view positions alone,
+    mapping.associate.GeometryEdgeScorer), or their 'mean' or 'max'. nested_overlap: a
+    box covered this much (intersection over its area) by a higher-scoring box of its
+    class in its image is dropped before association (1: none).
     Output: all_layers (GeoJSON: a file per layer), viz (a folder of scene pictures),
     resume (continue OUT.partial/), overwrite.
     max_pixels: images whose header claims more pixels are skipped and counted.

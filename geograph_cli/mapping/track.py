@@ -290,8 +290,7 @@ def smoothed_images(images: MapImages, sigma_gps_m: float,
     if not track.smoothed.any():
         return images, track
     lat, lon = frame.to_geo(pos[:, 0] + track.shift_m[:, 0], pos[:, 1] + track.shift_m[:, 1])
-    gps_lat = images.lat if images.gps_lat is None else images.gps_lat
-    gps_lon = images.lon if images.gps_lon is None else images.gps_lon
+    gps_lat, gps_lon = images.fixes()
     return replace(images, lat=np.atleast_1d(np.asarray(lat, dtype=float)),
                    lon=np.atleast_1d(np.asarray(lon, dtype=float)),
                    gps_lat=gps_lat, gps_lon=gps_lon), track
