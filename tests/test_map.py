@@ -3,6 +3,7 @@ detector and an oracle GNN, and the cached-feature path against the model's own 
 
 from __future__ import annotations
 
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -19,6 +20,7 @@ from geograph_cli.mapping.detect import (
     detect_images,
     read_model_input,
 )
+from geograph_cli.mapping.evidence import MIN_SCORE_SHARE, score_cut
 from geograph_cli.mapping.localize import localise_detections
 from geograph_cli.mapping.run import map_frame
 
@@ -78,6 +80,46 @@ def test_window_association_maps_each_true_tree_once(street, tmp_path, min_views
     assert result.fused.expected_views is not None
     assert np.all(result.fused.expected_views >= result.fused.n_views)
     assert np.all(result.fused.score <= result.fused.detection_score + 1e-12)
+
+
+def test_score_cut_drops_exactly_the_objects_under_a_share_of_the_median(street,
+                                                                          tmp_path) -> None:
+    run = TruthRun(street, views=4)
+    spread = np.random.default_rng(0).uniform(0.1, 1.0, len(run.table.score))
+    run.table = replace(run.table, score=spread.astype(np.float32))
+    everything = run.run(tmp_path / "all", min_views=1, min_score=0.0, refine=False)
+    scores = everything.fused.score
+    assert everything.stats.low_score_dropped == 0 and everything.stats.score_cut == 0.0
+    cut = MIN_SCORE_SHARE * float(np.median(scores))
+    assert (scores < cut).any()  # the street has objects under the cut: it matters
+    auto = run.run(tmp_path / "auto", min_views=1, refine=False)
+    assert auto.stats.score_cut == pytest.approx(cut)
+    assert auto.stats.low_score_dropped == int((scores < cut).sum())
+    kept = everything.fused.take(scores >= cut)
+    assert np.allclose(np.sort(auto.fused.east), np.sort(kept.east))
+    assert np.all(auto.fused.score >= cut)
+    # A fixed cut is taken as given.
+    fixed = run.run(tmp_path / "fixed", min_views=1, min_score=0.5, refine=False)
+    assert len(fixed.fused.east) == int((scores >= 0.5).sum())
+
+
+def test_auto_score_cut_follows_the_detectors_score_level(street, tmp_path) -> None:
+    # A detector whose scores all run at half the level drops the same objects.
+    run = TruthRun(street, views=4)
+    spread = np.random.default_rng(1).uniform(0.1, 1.0, len(run.table.score))
+    run.table = replace(run.table, score=spread.astype(np.float32))
+    full = run.run(tmp_path / "full", min_views=1, refine=False)
+    assert full.stats.low_score_dropped > 0
+    run.table = replace(run.table, score=run.table.score * 0.5)
+    half = run.run(tmp_path / "half", min_views=1, refine=False)
+    assert half.stats.score_cut == pytest.approx(0.5 * full.stats.score_cut)
+    assert np.allclose(np.sort(half.fused.east), np.sort(full.fused.east))
+
+
+def test_score_cut_of_no_object_is_zero() -> None:
+    assert score_cut(np.zeros(0), None) == 0.0
+    assert score_cut(np.array([0.2, 0.8, 0.9]), None, share=0.5) == pytest.approx(0.4)
+    assert score_cut(np.array([0.2, 0.8]), 0.3) == 0.3
 
 
 def test_associate_scene_never_joins_two_detections_of_one_image() -> None:

@@ -70,6 +70,7 @@ def test_map_writes_four_consistent_layers_in_wgs84(cli, city, tmp_path) -> None
     res = cli("map", city, "--model", _model(city), "--out", out, *LOW)
     assert res.code == 0, res.stderr
     assert "objects" in res.stdout and "time: detect" in res.stdout
+    assert "under the score cut" in res.stdout  # --min-score auto says what it dropped
     layers = _read(out)
     assert set(layers) == set(LAYERS)
     for name, columns in LAYERS.items():
@@ -220,6 +221,8 @@ def test_existing_out_without_overwrite_exits_2_before_work(cli, city, tmp_path)
         (["--limit", "0"], "--limit"),
         (["--merge-radius", "-1"], "--merge-radius"),
         (["--association-rounds", "0"], "--association-rounds"),
+        (["--min-score", "high"], "--min-score"),
+        (["--min-score", "1.2"], "--min-score"),
         (["--cluster", "kmeans"], "--cluster"),
         (["--device", "tpu"], "--device"),
         (["--out", "map.shp"], ".shp"),

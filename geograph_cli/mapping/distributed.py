@@ -857,7 +857,7 @@ def _merge_and_write(merged: dict[str, Any], tile_results: list[Any], setup: Any
     written = write_layers(out, map_layers(result), overwrite=options.overwrite or
                            options.resume, all_layers=options.all_layers,
                            tables=map_tables(src, setup.loaded.path, options,
-                                             setup.loaded.classes))
+                                             setup.loaded.classes, result.stats.score_cut))
     stats.add_time("write", time.perf_counter() - t2)
     progress.end("write", f"{stats.objects} object(s) to {', '.join(str(p) for p in written)}")
     return MapRun(result, written, None, stats)

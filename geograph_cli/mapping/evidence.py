@@ -13,6 +13,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 DEFAULT_MAX_RANGE_M = 30.0
+# By default a map drops the objects scoring under this share of its median object score:
+# duplicates of a tree made from a few far views and lone false objects score low against
+# the trees most cameras agree on. A share of the map's own median, not a fixed score, so
+# the cut follows a detector whose scores run lower on unfamiliar images. 0.55 was best of
+# 0.45-0.7 for F1 at 4 m on the eleven fresh synthetic cities and held on the eight
+# `check` cities, the noisy ones and the evidence city (README, Results, "Score cut").
+MIN_SCORE_SHARE = 0.55
 
 
 @dataclass(frozen=True)
@@ -123,6 +130,15 @@ def evidence_score(det_score_mean: np.ndarray, n_views: np.ndarray,
     ratio = np.where(n_views > 0, ratio, 0.0)
     excess = np.maximum(0.0, (np.asarray(residual_m) / position_sigma_m) ** 2 - 1.0)
     return np.asarray(det_score_mean) * np.sqrt(ratio) * np.exp(-0.5 * excess)
+
+
+def score_cut(score: np.ndarray, min_score: float | None,
+              share: float = MIN_SCORE_SHARE) -> float:
+    """The score under which objects are dropped: min_score, or where it is None share x
+    the median of score (K,) (0 when there is no object)."""
+    if min_score is not None:
+        return float(min_score)
+    return share * float(np.median(score)) if len(score) else 0.0
 
 
 def drop_objects(labels: np.ndarray, keep: np.ndarray) -> np.ndarray:

@@ -32,8 +32,8 @@ DEFAULT_ASSOCIATION_ROUNDS = 2
 # The settings that change the map; a resumed run must share them with the interrupted one.
 RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
-                   "tile_size_m", "tile_margin_m", "min_views", "object_score", "refine",
-                   "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
+                   "tile_size_m", "tile_margin_m", "min_views", "min_score", "object_score",
+                   "refine", "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
                    "association_rounds", "register", "smooth_track")
 
 
@@ -61,7 +61,9 @@ class MapOptions:
     process and under torchrun) or 'scenes' (each scene
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
-    min_views images are dropped. object_score: 'evidence' (detection scores x views seen
+    min_views images are dropped, then those scoring under min_score (None: under
+    evidence.MIN_SCORE_SHARE x the median score of the map's objects; 0 keeps all).
+    object_score: 'evidence' (detection scores x views seen
     against views expected x ray consistency, mapping.evidence) or 'detections' (the mean
     detection score alone). refine: cameras and objects adjusted together after
     association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
@@ -97,6 +99,7 @@ class MapOptions:
     tile_size_m: float = 0.0
     tile_margin_m: float | None = None
     min_views: int = 2
+    min_score: float | None = None
     object_score: str = "evidence"
     refine: bool = True
     edges: str = "mean"
@@ -189,6 +192,9 @@ class MapStats:
     objects: int = 0
     mean_views: float = float("nan")
     refine_outliers: int = 0
+    few_views_dropped: int = 0  # objects seen in fewer than min_views images
+    low_score_dropped: int = 0  # objects under the score cut
+    score_cut: float = float("nan")  # the cut applied (MapOptions.min_score)
     nested_duplicates: int = 0
     capped: int = 0
     refine_moved_beyond_4sigma: int = 0

@@ -56,6 +56,19 @@ def _validate_association(window_radius: float, tile_size: float, tile_margin: f
         raise UsageError(f"--tile-margin must not be negative (got {tile_margin})")
 
 
+def _min_score(text: str) -> float | None:
+    """--min-score as MapOptions.min_score: 'auto' is None, else a number in [0, 1]."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        value = float("nan")
+    if not 0.0 <= value <= 1.0:
+        raise UsageError(f"--min-score must be 'auto' or a number in [0, 1] (got {text!r})")
+    return value
+
+
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
               limit: int | None, merge_radius: float) -> None:
@@ -152,7 +165,13 @@ def map_command(
         None, "--tile-margin", help="Overlap around each tile in metres (default "
                                     "2 x window radius + 40)."),
     min_views: int = typer.Option(2, "--min-views",
-                                  help="Drop objects seen in fewer images (1 keeps all)."),
+                                  help="Drop objects seen in fewer images (1 keeps single "
+                                       "views; --min-score still applies)."),
+    min_score: str = typer.Option(
+        "auto", "--min-score",
+        help="Drop objects scoring under this (0 keeps all). auto: under 0.55 x the map's "
+             "median object score, so duplicates seen from a few far views and lone false "
+             "objects go while the cut follows the detector's own score level."),
     max_nodes: int = typer.Option(256, "--max-nodes",
                                   help="Most detections in one window or scene."),
     nested_overlap: float = typer.Option(
@@ -203,6 +222,7 @@ def map_command(
     """Detect, associate and localise objects in every scene, then merge them into one map."""
     _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius)
     _validate_association(window_radius, tile_size, tile_margin, min_views, max_nodes)
+    min_score_value = _min_score(min_score)
     if not 0.0 < nested_overlap <= 1.0:
         raise UsageError(f"--nested-overlap must lie in (0, 1] (got {nested_overlap})")
     if association_rounds is not None:
@@ -236,7 +256,8 @@ def map_command(
         threads=threads, all_layers=all_layers, viz=viz,
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
-        tile_margin_m=tile_margin, min_views=min_views, max_nodes=max_nodes,
+        tile_margin_m=tile_margin, min_views=min_views, min_score=min_score_value,
+        max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
         association_rounds=association_rounds, register=register,
         smooth_track=smooth_track, gps_sigma_m=gps_sigma,
