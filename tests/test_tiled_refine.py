@@ -102,8 +102,9 @@ def test_tiles_refine_the_city_like_the_whole_map(city, whole, tiled) -> None:
     # street the bearings tie neighbouring cameras far tighter than GPS (2 m) does, so a
     # camera's pose leans on GPS fixes a few hundred metres away; a 100 m margin (the
     # map's default for 30 m windows) leaves a tile's own objects within a few cm of the
-    # whole map's. Measured on this city: median 2.3 cm, p99 10.7 cm, max 14.1 cm (with
-    # 50 m: p99 66 cm; with a margin covering the city: identical).
+    # whole map's. Measured on this city: median 1.0 cm, p99 6.6 cm, max 10.6 cm (before
+    # far views counted less: 2.3 / 10.7 / 14.1 cm; with 50 m: p99 66 cm; with a margin
+    # covering the city: identical).
     gap = np.hypot(*(refined.obj_pos - whole.obj_pos).T)
     assert np.median(gap) < 0.05 and np.percentile(gap, 99) < 0.15 and gap.max() < 0.25
     cam_gap = np.hypot(*(refined.camera_shift_m - whole.camera_shift_m).T)

@@ -52,7 +52,9 @@ class RefineError(RuntimeError):
 class RefineOptions:
     """sigma_gps_m: GPS sigma per axis (m); sigma_heading_deg: compass sigma (deg);
     bearing_floor_deg and bearing_box_frac: a detection's bearing sigma is the larger of
-    the floor and this fraction of its box's angular width; outlier_gate in sigmas;
+    the floor and this fraction of its box's angular width, times 1 + its range /
+    bearing_range_m (far views count less; 15 m was best of 4-30 m and none at 2 and 4 m
+    on the fresh cities, README, Results, "Far views"); outlier_gate in sigmas;
     range_sigma_frac: the range prior's sigma as a fraction of the range (0.3 suits the
     geo net's ranges, std about 17 % with a pull to the mean)."""
 
@@ -60,6 +62,7 @@ class RefineOptions:
     sigma_heading_deg: float = 2.0
     bearing_floor_deg: float = 0.5
     bearing_box_frac: float = 0.1
+    bearing_range_m: float = 15.0
     outlier_gate: float = 3.0
     range_sigma_frac: float = 0.3
 
@@ -108,7 +111,10 @@ def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
     rows = np.flatnonzero(has)
     sigma = np.maximum(options.bearing_floor_deg,
                        options.bearing_box_frac * box_angular_width_deg(table, images))
+    # Far views are the least sure: their boxes are small, often cut by nearer objects
+    # in line with them, and the ones association gets wrong.
     rng = np.linalg.norm(places.pos - places.cam, axis=1)
+    sigma = sigma * (1.0 + np.where(np.isfinite(rng), rng, 0.0) / options.bearing_range_m)
     shared = views_per_object(labels, table.image) >= 2
     if not shared.any():  # no camera sees an object another camera sees: nothing to adjust
         zeros = np.zeros(len(labels), dtype=bool)
