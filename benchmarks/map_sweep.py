@@ -9,7 +9,10 @@ variant and scores each map against the split's truth (evaluation.map, the
     python benchmarks/map_sweep.py --data DATA --model RUN/last.pt --split val \\
         --variants '{"default": {}, "gnn only": {"edges": "gnn"}, "no refine": {"refine": false}}'
 
-A variant is a JSON object of MapOptions fields.
+A variant is a JSON object of MapOptions fields, and two knobs the command line does not
+have: "refine": an object of RefineOptions fields (the adjustment's weights, e.g.
+{"bearing_range_m": 1e9}) and "score_share": the share of the median object score that
+`--min-score auto` cuts at (evidence.MIN_SCORE_SHARE).
 """
 
 from __future__ import annotations
@@ -19,14 +22,20 @@ import json
 import pickle
 import tempfile
 import time
+from contextlib import ExitStack
+from dataclasses import replace
+from functools import partial
 from pathlib import Path
+from unittest import mock
 
 import torch
 
 from geograph_cli.data.index import PreparedDataset
 from geograph_cli.evaluation.map import PredictedObjects, evaluate_map, truth_objects
+from geograph_cli.mapping import run as map_run_module
 from geograph_cli.mapping.associate import ModelEdgeScorer
 from geograph_cli.mapping.detect import BatchDetector, MapImages, detect_images
+from geograph_cli.mapping.evidence import score_cut
 from geograph_cli.mapping.input import read_map_input
 from geograph_cli.mapping.layers import map_layers
 from geograph_cli.mapping.localize import localise_detections
@@ -60,14 +69,25 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
 
     scorer_for(table, frame) -> EdgeScorer replaces the model's edge scorer (None: the
     model's GNN), as ``run_map`` allows. The images' poses are track-smoothed first as
-    ``map_run`` does (MapOptions.smooth_track)."""
+    ``map_run`` does (MapOptions.smooth_track). fields may hold "refine" and
+    "score_share" (the module notes)."""
     net, cfg = loaded.model, loaded.config
+    fields = dict(fields)
+    knobs = ExitStack()
+    if "refine" in fields:
+        weights = fields.pop("refine")
+        base = map_run_module.refine_options
+        knobs.enter_context(mock.patch.object(
+            map_run_module, "refine_options", lambda o: replace(base(o), **weights)))
+    if "score_share" in fields:
+        knobs.enter_context(mock.patch.object(
+            map_run_module, "score_cut", partial(score_cut, share=fields.pop("score_share"))))
     options = MapOptions(**fields).for_model(cfg)
     images = track_smoothed(images, options)
     if scorer_for is None:
         def scorer_for(table, frame):  # noqa: ANN001, ANN202
             return ModelEdgeScorer(net, images, table, frame)
-    with tempfile.TemporaryDirectory() as tmp:
+    with knobs, tempfile.TemporaryDirectory() as tmp:
         store = PartialStore(Path(tmp) / "partial")
         store.open({"sweep": 1}, False)
         return run_map(images, inputs.scenes, loaded.classes, lambda _: iter(chunks),
