@@ -35,7 +35,7 @@ from geograph_cli.evaluation.map import PredictedObjects, evaluate_map, truth_ob
 from geograph_cli.mapping import run as map_run_module
 from geograph_cli.mapping.associate import ModelEdgeScorer
 from geograph_cli.mapping.detect import BatchDetector, MapImages, detect_images
-from geograph_cli.mapping.evidence import score_cut
+from geograph_cli.mapping.evidence import class_score_cuts
 from geograph_cli.mapping.input import read_map_input
 from geograph_cli.mapping.layers import map_layers
 from geograph_cli.mapping.localize import localise_detections
@@ -81,7 +81,8 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
             map_run_module, "refine_options", lambda o: replace(base(o), **weights)))
     if "score_share" in fields:
         knobs.enter_context(mock.patch.object(
-            map_run_module, "score_cut", partial(score_cut, share=fields.pop("score_share"))))
+            map_run_module, "class_score_cuts",
+            partial(class_score_cuts, share=fields.pop("score_share"))))
     options = MapOptions(**fields).for_model(cfg)
     images = track_smoothed(images, options)
     if scorer_for is None:

@@ -20,7 +20,7 @@ from geograph_cli.mapping.detect import (
     detect_images,
     read_model_input,
 )
-from geograph_cli.mapping.evidence import MIN_SCORE_SHARE, score_cut
+from geograph_cli.mapping.evidence import MIN_SCORE_SHARE, class_score_cuts, score_cut
 from geograph_cli.mapping.localize import localise_detections
 from geograph_cli.mapping.run import map_frame
 
@@ -89,11 +89,11 @@ def test_score_cut_drops_exactly_the_objects_under_a_share_of_the_median(street,
     run.table = replace(run.table, score=spread.astype(np.float32))
     everything = run.run(tmp_path / "all", min_views=1, min_score=0.0, refine=False)
     scores = everything.fused.score
-    assert everything.stats.low_score_dropped == 0 and everything.stats.score_cut == 0.0
+    assert everything.stats.low_score_dropped == 0 and everything.stats.score_cut == {"tree": 0.0}
     cut = MIN_SCORE_SHARE * float(np.median(scores))
     assert (scores < cut).any()  # the street has objects under the cut: it matters
     auto = run.run(tmp_path / "auto", min_views=1, refine=False)
-    assert auto.stats.score_cut == pytest.approx(cut)
+    assert auto.stats.score_cut == {"tree": pytest.approx(cut)}
     assert auto.stats.low_score_dropped == int((scores < cut).sum())
     kept = everything.fused.take(scores >= cut)
     assert np.allclose(np.sort(auto.fused.east), np.sort(kept.east))
@@ -112,7 +112,7 @@ def test_auto_score_cut_follows_the_detectors_score_level(street, tmp_path) -> N
     assert full.stats.low_score_dropped > 0
     run.table = replace(run.table, score=run.table.score * 0.5)
     half = run.run(tmp_path / "half", min_views=1, refine=False)
-    assert half.stats.score_cut == pytest.approx(0.5 * full.stats.score_cut)
+    assert half.stats.score_cut["tree"] == pytest.approx(0.5 * full.stats.score_cut["tree"])
     assert np.allclose(np.sort(half.fused.east), np.sort(full.fused.east))
 
 
@@ -120,6 +120,15 @@ def test_score_cut_of_no_object_is_zero() -> None:
     assert score_cut(np.zeros(0), None) == 0.0
     assert score_cut(np.array([0.2, 0.8, 0.9]), None, share=0.5) == pytest.approx(0.4)
     assert score_cut(np.array([0.2, 0.8]), 0.3) == 0.3
+
+
+def test_each_class_is_cut_against_its_own_median() -> None:
+    # Signs the detector scores lower than trees are not cut against the trees' level.
+    score = np.array([0.9, 0.8, 0.95, 0.4, 0.3, 0.35])
+    cls = np.array([0, 0, 0, 1, 1, 1])
+    cuts = class_score_cuts(score, cls, None, share=0.5)
+    assert cuts == {0: pytest.approx(0.45), 1: pytest.approx(0.175)}
+    assert class_score_cuts(score, cls, 0.3) == {0: 0.3, 1: 0.3}
 
 
 def test_associate_scene_never_joins_two_detections_of_one_image() -> None:

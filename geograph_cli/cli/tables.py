@@ -141,9 +141,9 @@ def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
     table.add_row("objects", str(stats.objects))
     if stats.few_views_dropped:
         table.add_row("dropped: too few views", str(stats.few_views_dropped))
-    if not math.isnan(stats.score_cut):
+    if stats.score_cut:
         table.add_row("dropped: under the score cut",
-                      f"{stats.low_score_dropped} (cut {stats.score_cut:.2f})")
+                      f"{stats.low_score_dropped} (cut {stats.score_cut_text()})")
     table.add_row("mean views per object",
                   "-" if stats.objects == 0 else f"{stats.mean_views:.2f}")
     if stats.smoothed:  # --smooth-track

@@ -141,6 +141,14 @@ def score_cut(score: np.ndarray, min_score: float | None,
     return share * float(np.median(score)) if len(score) else 0.0
 
 
+def class_score_cuts(score: np.ndarray, class_index: np.ndarray, min_score: float | None,
+                     share: float = MIN_SCORE_SHARE) -> dict[int, float]:
+    """score_cut per class index present in class_index (K,): each class against its own
+    median, since a detector's scores run at a level of their own for each class."""
+    return {int(c): score_cut(score[class_index == c], min_score, share)
+            for c in np.unique(class_index)}
+
+
 def drop_objects(labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Labels (N,) with the objects not in the mask keep (K,) removed (their detections
     -1) and the others renumbered 0..k-1 in order."""

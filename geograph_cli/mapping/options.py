@@ -194,7 +194,7 @@ class MapStats:
     refine_outliers: int = 0
     few_views_dropped: int = 0  # objects seen in fewer than min_views images
     low_score_dropped: int = 0  # objects under the score cut
-    score_cut: float = float("nan")  # the cut applied (MapOptions.min_score)
+    score_cut: dict[str, float] = field(default_factory=dict)  # class -> the cut applied
     nested_duplicates: int = 0
     capped: int = 0
     refine_moved_beyond_4sigma: int = 0
@@ -205,6 +205,13 @@ class MapStats:
     registered: int = 0  # cameras registered before association (MapOptions.register)
     register_shift_m: float = float("nan")  # their mean move, metres
     seconds: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
+
+    def score_cut_text(self) -> str:
+        """The score cuts in words: '0.43', or 'tree 0.43, sign 0.31' for several classes
+        ('-' before scoring)."""
+        if len(self.score_cut) == 1:
+            return f"{next(iter(self.score_cut.values())):.2f}"
+        return ", ".join(f"{k} {v:.2f}" for k, v in self.score_cut.items()) or "-"
 
     def add_time(self, stage: str, seconds: float) -> None:
         self.seconds[stage] = self.seconds.get(stage, 0.0) + seconds

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import hashlib
 import json
-import math
 import shlex
 import sys
 from dataclasses import asdict
@@ -35,16 +34,17 @@ def file_sha256(path: Path, block: int = 1 << 20) -> str:
 
 
 def map_provenance(src: Path, model_path: Path, options: MapOptions, classes: list[str],
-                   now: datetime | None = None, score_cut: float | None = None
+                   now: datetime | None = None, score_cut: dict[str, float] | None = None
                    ) -> dict[str, str]:
     """The ``meta`` rows of a map (see the module notes); the command line is
-    options.command_line, else this process's arguments; score_cut: the object score
-    under which objects were dropped (MapStats.score_cut), recorded beside min_score."""
+    options.command_line, else this process's arguments; score_cut: per class the object
+    score under which objects were dropped (MapStats.score_cut), recorded beside
+    min_score."""
     settings: dict[str, Any] = {k: (str(v) if isinstance(v, Path) else v)
                                 for k, v in asdict(options).items() if k != "command_line"}
     settings["association_rounds"] = options.rounds()  # the rounds that ran, not None
-    if score_cut is not None and math.isfinite(score_cut):
-        settings["score_cut"] = score_cut  # what min_score (None: auto) came to
+    if score_cut:
+        settings["score_cut"] = score_cut  # what min_score (None: auto) came to, per class
     command = options.command_line or " ".join(shlex.quote(a) for a in sys.argv)
     return {
         "format_version": MAP_FORMAT_VERSION,
@@ -61,7 +61,7 @@ def map_provenance(src: Path, model_path: Path, options: MapOptions, classes: li
 
 
 def map_tables(src: Path, model_path: Path, options: MapOptions, classes: list[str],
-               score_cut: float | None = None) -> dict[str, Any]:
+               score_cut: dict[str, float] | None = None) -> dict[str, Any]:
     """The attribute tables of a map GeoPackage: ``meta`` and ``layer_styles``."""
     from geograph_cli.export.qgis import layer_styles_table, map_styles, meta_table
 

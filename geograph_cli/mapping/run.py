@@ -38,7 +38,7 @@ from geograph_cli.mapping.associate import (
     run_window_association,
 )
 from geograph_cli.mapping.detect import DetectionTable, MapImages, nested_duplicates
-from geograph_cli.mapping.evidence import drop_objects, score_by_evidence, score_cut
+from geograph_cli.mapping.evidence import class_score_cuts, drop_objects, score_by_evidence
 from geograph_cli.mapping.global_association import CameraSet, labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
@@ -255,14 +255,14 @@ def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
         progress.end("refine", f"cameras moved {stats.camera_shift_m:.2f} m on average, "
                                f"{stats.refine_outliers} outlier detection(s)")
     progress.begin("merge")
-    labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, options,
-                                   stats, None if shifts is None else shifts[0])
+    labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, classes,
+                                   options, stats, None if shifts is None else shifts[0])
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
     progress.end("merge", f"{stats.objects} object(s) ({stats.few_views_dropped} seen in "
                           f"fewer than {options.min_views} image(s) and "
-                          f"{stats.low_score_dropped} scoring under {stats.score_cut:.2f} "
-                          "dropped)")
+                          f"{stats.low_score_dropped} scoring under "
+                          f"{stats.score_cut_text()} dropped)")
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
     return MapResult(images, ok, table, places, labels, fused, frame, classes, stats,
                      *(shifts or (None, None)))
@@ -325,13 +325,14 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
 
 def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                    places: DetectionPlaces, images: MapImages, ok: np.ndarray,
-                   frame: LocalFrame, options: MapOptions, stats: MapStats,
-                   camera_shift_m: np.ndarray | None = None
+                   frame: LocalFrame, classes: Sequence[str], options: MapOptions,
+                   stats: MapStats, camera_shift_m: np.ndarray | None = None
                    ) -> tuple[np.ndarray, FusedObjects]:
     """Objects scored by their evidence (mapping.evidence); those seen in fewer than
-    options.min_views images dropped, then those under the score cut (options.min_score;
-    counts and the cut into stats). camera_shift_m (M, 2): refined minus GPS camera
-    positions, if refined. Returns the new labels (N,) and objects."""
+    options.min_views images dropped, then those under their class's score cut
+    (options.min_score; counts and the cut per class name into stats). camera_shift_m
+    (M, 2): refined minus GPS camera positions, if refined. Returns the new labels (N,)
+    and objects."""
     cameras = map_cameras(images, frame)
     if camera_shift_m is not None:
         cameras.pos = cameras.pos + camera_shift_m
@@ -345,11 +346,12 @@ def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTabl
     keep = fused.n_views >= options.min_views
     # The cut is taken over the whole map's objects at once, so tiles and torchrun ranks
     # (which assemble here) drop the same objects as one piece.
-    cut = score_cut(fused.score[keep], options.min_score)
+    cuts = class_score_cuts(fused.score[keep], fused.class_index[keep], options.min_score)
+    cut = np.array([cuts.get(int(c), 0.0) for c in fused.class_index])
     low = keep & (fused.score < cut)
     stats.few_views_dropped = int((~keep).sum())
     stats.low_score_dropped = int(low.sum())
-    stats.score_cut = cut
+    stats.score_cut = {classes[c]: v for c, v in cuts.items()}
     keep &= ~low
     return drop_objects(labels, keep), fused.take(keep)
 
