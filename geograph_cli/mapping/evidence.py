@@ -13,12 +13,13 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 DEFAULT_MAX_RANGE_M = 30.0
-# By default a map drops the objects scoring under this share of its median object score:
-# duplicates of a tree made from a few far views and lone false objects score low against
-# the trees most cameras agree on. A share of the map's own median, not a fixed score, so
-# the cut follows a detector whose scores run lower on unfamiliar images. 0.55 was best of
-# 0.45-0.7 for F1 at 4 m on the eleven fresh synthetic cities and held on the eight
-# `check` cities, the noisy ones and the evidence city (README, Results, "Score cut").
+# By default a map drops the objects scoring under this share of the median score of its
+# objects of their class: duplicates of a tree made from a few far views and lone false
+# objects score low against the trees most cameras agree on. A share of the map's own
+# median, not a fixed score, so the cut follows a detector whose scores run lower on
+# unfamiliar images. 0.55 was best of 0.45-0.65 for F1 at 4 m on the eleven fresh
+# synthetic cities; `check` would take a little more (README, Results, "Score cut and far
+# views").
 MIN_SCORE_SHARE = 0.55
 
 

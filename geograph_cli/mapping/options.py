@@ -62,7 +62,8 @@ class MapOptions:
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
     min_views images are dropped, then those scoring under min_score (None: under
-    evidence.MIN_SCORE_SHARE x the median score of the map's objects; 0 keeps all).
+    evidence.MIN_SCORE_SHARE x the median score of the map's objects of their class;
+    0 keeps all).
     object_score: 'evidence' (detection scores x views seen
     against views expected x ray consistency, mapping.evidence) or 'detections' (the mean
     detection score alone). refine: cameras and objects adjusted together after

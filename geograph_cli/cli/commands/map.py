@@ -169,9 +169,10 @@ def map_command(
                                        "views; --min-score still applies)."),
     min_score: str = typer.Option(
         "auto", "--min-score",
-        help="Drop objects scoring under this (0 keeps all). auto: under 0.55 x the map's "
-             "median object score, so duplicates seen from a few far views and lone false "
-             "objects go while the cut follows the detector's own score level."),
+        help="Drop objects scoring under this (0 keeps all). auto: under 0.55 x the median "
+             "score of the map's objects of their class, so duplicates seen from a few far "
+             "views and lone false objects go while the cut follows the detector's own "
+             "score level."),
     max_nodes: int = typer.Option(256, "--max-nodes",
                                   help="Most detections in one window or scene."),
     nested_overlap: float = typer.Option(
