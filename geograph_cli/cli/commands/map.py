@@ -168,7 +168,7 @@ def map_command(
                                   help="Drop objects seen in fewer images (1 keeps single "
                                        "views; --min-score still applies)."),
     min_score: str = typer.Option(
-        "auto", "--min-score",
+        "auto", "--min-score", metavar="auto|SCORE",
         help="Drop objects scoring under this (0 keeps all). auto: under 0.55 x the median "
              "score of the map's objects of their class, so duplicates seen from a few far "
              "views and lone false objects go while the cut follows the detector's own "
