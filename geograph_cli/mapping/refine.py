@@ -54,7 +54,8 @@ class RefineOptions:
     bearing_floor_deg and bearing_box_frac: a detection's bearing sigma is the larger of
     the floor and this fraction of its box's angular width, times 1 + its range /
     bearing_range_m (far views count less; 15 m was best of 4-30 m and none at 2 and 4 m
-    on the fresh cities, README, Results, "Far views"); outlier_gate in sigmas;
+    on the fresh cities: README, Results, "Score cut and far views"); outlier_gate in
+    sigmas;
     range_sigma_frac: the range prior's sigma as a fraction of the range (0.3 suits the
     geo net's ranges, std about 17 % with a pull to the mean)."""
 
