@@ -321,5 +321,7 @@ def register(app: typer.Typer) -> None:
         epilog="Example: geograph map photos/ -o trees.gpkg  (the newest runs/*/best.pt; "
                "--model runs/r1 to choose)\n\n"
                "GPS off by several metres: geograph map photos/ -o trees.gpkg "
-               "--gps-sigma 5 --heading-sigma 5",
+               "--gps-sigma 5 --heading-sigma 5\n\n"
+               "Every object, to threshold its score yourself: geograph map photos/ "
+               "-o all.gpkg --min-views 1 --min-score 0",
     )(map_command)
