@@ -157,6 +157,71 @@ def test_views_cut_scenes_and_appearance_model_row(cli, tiny, tmp_path) -> None:
 
 
 @pytest.mark.filterwarnings("ignore:'crs' was not provided")
+def _with_extras(tiny: dict[str, Path], path: Path, extra_east_m: list[float]
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """The test split's true objects as a map plus one prediction per extra_east_m, that far
+    east of the city's northernmost object and 30 m north of it (no true object near);
+    returns the extras' (lat, lon)."""
+    truth = truth_objects(PreparedDataset.open(tiny["data"]), "test")
+    frame = LocalFrame.around(truth.lat, truth.lon)
+    e, n = (np.asarray(v) for v in frame.to_local(truth.lat, truth.lon))
+    top = int(np.argmax(n))
+    x_lat, x_lon = (np.asarray(v) for v in frame.to_geo(e[top] + np.array(extra_east_m),
+                                                        np.full(len(extra_east_m),
+                                                                n[top] + 30.0)))
+    keep = ~truth.difficult
+    lat = np.concatenate([truth.lat[keep], x_lat])
+    lon = np.concatenate([truth.lon[keep], x_lon])
+    k = len(lat)
+    write_layers(path, {"objects": objects_layer(lat, lon, np.linspace(1, 0.5, k),
+                                                 np.full(k, 2), np.ones(k))})
+    return x_lat, x_lon
+
+
+def test_ignore_positions_count_neither_way(cli, tiny, tmp_path) -> None:
+    x_lat, x_lon = _with_extras(tiny, tmp_path / "m.gpkg", [0.0, 20.0, 40.0])
+    # Two of the three extras stand on unlabelled objects; the third is a false object. A
+    # row marked labelled 1 is not a place to ignore.
+    (tmp_path / "unlabelled.csv").write_text(
+        "instance_id,lat,lon,labelled\n"
+        f"-1,{x_lat[0]:.8f},{x_lon[0]:.8f},0\n-1,{x_lat[1]:.8f},{x_lon[1]:.8f},0\n"
+        f"7,{x_lat[2]:.8f},{x_lon[2]:.8f},1\n")
+    plain = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+                "--json", tmp_path / "plain.json")
+    ignored = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+                  "--ignore", tmp_path / "unlabelled.csv", "--json", tmp_path / "ign.json")
+    assert plain.code == 0 and ignored.code == 0, (plain.stderr, ignored.stderr)
+    assert "2 unlabelled position(s)" in ignored.stdout
+    a = json.loads((tmp_path / "plain.json").read_text())["haversine"]
+    b = json.loads((tmp_path / "ign.json").read_text())["haversine"]
+    by_a = {t["max_dist_m"]: t for t in a["thresholds"]}
+    by_b = {t["max_dist_m"]: t for t in b["thresholds"]}
+    assert by_a[4.0]["fp"] == 3 and by_b[4.0]["fp"] == 1
+    assert by_a[4.0]["tp"] == by_b[4.0]["tp"] and by_a[4.0]["recall"] == by_b[4.0]["recall"]
+    # The dataset's own counts are reported, not the ignored places.
+    assert (b["n_true"], b["n_difficult"], b["ignored_positions"]) == \
+        (a["n_true"], a["n_difficult"], 2)
+
+
+def test_bad_ignore_files_exit_with_one_line(cli, tiny, tmp_path) -> None:
+    _with_extras(tiny, tmp_path / "m.gpkg", [0.0])
+    (tmp_path / "nolon.csv").write_text("lat\n34.1\n")
+    (tmp_path / "text.csv").write_text("lat,lon\n34.1,east\n")
+    (tmp_path / "far.csv").write_text("lat,lon\n134.1,-118.1\n")
+    for name, message in (("nolon.csv", "missing: lon"), ("text.csv", "line 2"),
+                          ("far.csv", "line 2")):
+        res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+                  "--ignore", tmp_path / name)
+        assert res.code == 1, (name, res.stderr)
+        line = _one_line(res.stderr)
+        assert message in line and name in line
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+              "--ignore", tmp_path / "nowhere.csv")
+    assert res.code == 2 and "nowhere.csv" in _one_line(res.stderr)
+    res = cli("eval", "--data", tiny["data"], "--ignore", tmp_path / "nolon.csv")
+    assert res.code == 2 and "--ignore" in _one_line(res.stderr)
+
+
 def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
     layer = objects_layer(np.array([34.1]), np.array([-118.1]), np.array([0.5]), np.array([2]),
                           np.array([1.0]))

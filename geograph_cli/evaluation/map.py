@@ -4,18 +4,22 @@
 from a prepared dataset; ``read_map_objects`` the Point objects of a map file (EPSG:4326
 degrees; a layer without a CRS is refused); ``evaluate_map`` matches them greedily in
 score order at each threshold (metres) and gives precision, recall, F1 and the geo error
-(haversine metres) of the matches within max_dist_m.
+(haversine metres) of the matches within max_dist_m. ``read_ignore_positions`` reads
+places where unlabelled objects stand (``eval --ignore``): predictions there count as
+neither true nor false, like those on difficult objects.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import csv
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
 from geograph_cli.errors import DataError
+from geograph_cli.geometry import haversine_m
 from geograph_cli.metrics.geo import (
     MapMetrics,
     Matching,
@@ -178,13 +182,58 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
 @dataclass(frozen=True)
 class MapEvaluation:
     """A map scored against the truth: metrics (MapMetrics), the matching at the error
-    threshold, and a precision/recall curve per threshold (metres -> PRCurve)."""
+    threshold, and a precision/recall curve per threshold (metres -> PRCurve); truth holds
+    the ignored places too (instance id -1) when there are any."""
 
     metrics: MapMetrics
     matching: Matching
     curves: dict[float, PRCurve]
     pred: PredictedObjects
     truth: TruthObjects
+    ignored_positions: int = 0  # unlabelled places near the map taken as ignore objects
+
+
+def read_ignore_positions(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(lat, lon) degrees of the rows of a CSV with lat and lon columns: places where an
+    object stands that carries no label. With a `labelled` column (a ``geograph synth``
+    city's truth/objects.csv as it is) only its rows with labelled 0 count. DataError
+    naming the file and line for a missing column or a value that is not a number."""
+    try:
+        with open(path, newline="", encoding="utf-8") as fh:
+            reader = csv.DictReader(fh)
+            fields = reader.fieldnames or []
+            rows = list(reader)
+    except (OSError, UnicodeDecodeError, csv.Error) as exc:
+        raise DataError(f"cannot read it as CSV ({exc})", path=path) from None
+    missing = [c for c in ("lat", "lon") if c not in fields]
+    if missing:
+        raise DataError(f"needs columns lat and lon (missing: {', '.join(missing)})",
+                        path=path)
+    lat, lon = [], []
+    for line, row in enumerate(rows, start=2):
+        try:
+            if "labelled" in row and int(float(row["labelled"])) != 0:
+                continue
+            la, lo = float(row["lat"]), float(row["lon"])
+        except (TypeError, ValueError):
+            raise DataError(f"line {line}: lat, lon and labelled must be numbers",
+                            path=path) from None
+        if not (-90.0 <= la <= 90.0 and -180.0 <= lo <= 180.0):
+            raise DataError(f"line {line}: ({la}, {lo}) is not a latitude, longitude",
+                            path=path)
+        lat.append(la)
+        lon.append(lo)
+    return np.array(lat, dtype=float), np.array(lon, dtype=float)
+
+
+def with_ignored(truth: TruthObjects, lat: np.ndarray, lon: np.ndarray) -> TruthObjects:
+    """The truth with positions (lat, lon degrees) where predictions are neither true nor
+    false: added as difficult objects (metrics.geo's ignore rule), instance id -1."""
+    n = len(lat)
+    return TruthObjects(np.concatenate([truth.lat, lat]), np.concatenate([truth.lon, lon]),
+                        np.concatenate([truth.difficult, np.ones(n, dtype=bool)]),
+                        np.concatenate([truth.instance_id, np.full(n, -1, np.int64)]),
+                        [*truth.class_name, *(["unlabelled"] * n)])
 
 
 def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
@@ -202,13 +251,35 @@ def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
     return MapEvaluation(metrics, matching, curves, pred, truth)
 
 
-def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: float
-                      ) -> MapEvaluation:
+def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: float,
+                      ignore: Path | None = None) -> MapEvaluation:
     """``geograph eval --haversine``: a map file's objects against a prepared dataset's true
-    objects of split, at 2, 4 and 8 m and max_dist_m (metres)."""
+    objects of split, at 2, 4 and 8 m and max_dist_m (metres); ignore: a CSV of unlabelled
+    positions (read_ignore_positions) whose predictions count neither way. The counts in
+    the metrics are the dataset's own objects'; ignored_positions says how many ignore
+    positions lay within the widest threshold of a prediction (the others cannot matter)."""
     from geograph_cli.data.index import PreparedDataset
 
     predicted = read_map_objects(pred)
     truth_set = truth_objects(PreparedDataset.open(truth), split)
     thresholds = tuple(sorted({2.0, 4.0, 8.0, float(max_dist_m)}))
-    return evaluate_map(predicted, truth_set, thresholds, max_dist_m)
+    if ignore is None:
+        return evaluate_map(predicted, truth_set, thresholds, max_dist_m)
+    lat, lon = read_ignore_positions(ignore)
+    near = _near_any(lat, lon, predicted.lat, predicted.lon, max(thresholds))
+    ev = evaluate_map(predicted, with_ignored(truth_set, lat[near], lon[near]), thresholds,
+                      max_dist_m)
+    k = int(near.sum())
+    metrics = replace(ev.metrics, n_true=ev.metrics.n_true - k,
+                      n_difficult=ev.metrics.n_difficult - k)
+    return replace(ev, metrics=metrics, ignored_positions=k)
+
+
+def _near_any(lat: np.ndarray, lon: np.ndarray, to_lat: np.ndarray, to_lon: np.ndarray,
+              radius_m: float) -> np.ndarray:
+    """(len(lat),) whether each point lies within radius_m (haversine metres) of any of
+    (to_lat, to_lon)."""
+    if len(lat) == 0 or len(to_lat) == 0:
+        return np.zeros(len(lat), dtype=bool)
+    return np.array([np.min(haversine_m(a, o, to_lat, to_lon)) <= radius_m
+                     for a, o in zip(lat, lon, strict=True)], dtype=bool)

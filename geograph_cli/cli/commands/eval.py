@@ -22,6 +22,11 @@ def eval_command(
                                         "score column, scored against --truth."),
     truth: Path = typer.Option(None, "--truth",
                                help="Prepared folder holding the true objects (default --data)."),
+    ignore: Path = typer.Option(
+        None, "--ignore",
+        help="With --haversine: a CSV (lat, lon) of places where objects stand without a "
+             "label; predictions there count as neither true nor false. A synth city's "
+             "truth/objects.csv works as it is (its rows with labelled 0)."),
     model: Path = typer.Option(None, "--model",
                                help="Run folder or checkpoint to evaluate (without --model "
                                     "and --haversine: the newest runs/*/best.pt, as map)."),
@@ -54,6 +59,8 @@ def eval_command(
     if haversine is None and model is None and data is None:
         raise UsageError("give --haversine PRED.gpkg --truth DATA (a map) and/or --data DATA "
                          "(a model: --model RUN, default the newest run)")
+    if ignore is not None and haversine is None:
+        raise UsageError("--ignore goes with --haversine (it marks places on a map)")
     if haversine is None and model is None:
         from geograph_cli.model.runs import default_model
 
@@ -66,6 +73,8 @@ def eval_command(
         if truth is None:
             raise UsageError("--haversine needs --truth DATA (the prepared dataset)")
         existing_path("--truth", truth)
+    if ignore is not None:
+        existing_path("--ignore", ignore)
     if model is not None:
         existing_path("--model", model)
         if data is None:
@@ -103,10 +112,17 @@ def eval_command(
     if haversine is not None:
         from geograph_cli.evaluation.map import evaluate_map_file
 
-        ev = evaluate_map_file(haversine, truth, split_name, max_dist)
-        print_table(map_table(ev, f"map {haversine.name} vs split {split}"))
+        ev = evaluate_map_file(haversine, truth, split_name, max_dist, ignore)
+        title = f"map {haversine.name} vs split {split}"
+        if ignore is not None:
+            title += (f" ({ev.ignored_positions} unlabelled position(s) of {ignore.name} "
+                      "near it ignored)")
+        print_table(map_table(ev, title))
         payload["haversine"] = {"pred": str(haversine), "truth": str(truth),
                                 **ev.metrics.to_dict()}
+        if ignore is not None:
+            payload["haversine"] |= {"ignore": str(ignore),
+                                     "ignored_positions": ev.ignored_positions}
         if plots is not None:
             written += haversine_plots(ev, plots)
     if model is not None:
