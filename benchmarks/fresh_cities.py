@@ -31,7 +31,7 @@ import torch
 from map_sweep import detect_once, map_variant, score_objects
 
 from geograph_cli.data.index import PreparedDataset
-from geograph_cli.evaluation.map import truth_objects
+from geograph_cli.evaluation.map import read_ignore_positions, truth_objects, with_ignored
 from geograph_cli.mapping.detect import MapImages
 from geograph_cli.model.reference import REFERENCE_MODEL
 
@@ -137,6 +137,9 @@ def main() -> None:
     ap.add_argument("--set", choices=tuple(CITY_SETS), default="fresh",
                     help="fresh: the eleven cities; noisy: four at GPS 4-5 m; noisy2: four "
                          "more at 4-6 m; check: eight at 1.5-3 m (the last two: session 7)")
+    ap.add_argument("--ignore-unlabelled", action="store_true",
+                    help="score with the trees the synth boxes without an id ignored (each "
+                         "city's truth/objects.csv, as `geograph eval --ignore` does)")
     ap.add_argument("--shuffle-names", action="store_true",
                     help="give the images random names (no drive order in them), so track "
                          "smoothing rebuilds the drives from the GPS")
@@ -151,7 +154,11 @@ def main() -> None:
         detected = detect_once(args.model, data, None, cache)
         if args.shuffle_names:
             detected = (*detected[:2], random_names(detected[2]), *detected[3:])
-        cities.append((name, detected, truth_objects(PreparedDataset.open(data), None)))
+        truth = truth_objects(PreparedDataset.open(data), None)
+        if args.ignore_unlabelled:
+            truth = with_ignored(truth, *read_ignore_positions(
+                args.work / name.split()[0] / "truth" / "objects.csv"))
+        cities.append((name, detected, truth))
     print("| variant | city | objects per true | P/R/F1 @2 m | P/R/F1 @4 m | AP@4 m | MAE m |")
     print("|---|---|---|---|---|---|---|")
     for vname, fields in variants.items():
