@@ -222,6 +222,7 @@ def test_bad_ignore_files_exit_with_one_line(cli, tiny, tmp_path) -> None:
     assert res.code == 2 and "--ignore" in _one_line(res.stderr)
 
 
+@pytest.mark.filterwarnings("ignore:'crs' was not provided")  # nocrs.gpkg is meant so
 def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
     layer = objects_layer(np.array([34.1]), np.array([-118.1]), np.array([0.5]), np.array([2]),
                           np.array([1.0]))
