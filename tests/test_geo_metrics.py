@@ -15,6 +15,7 @@ from geograph_cli.metrics.geo import (
     error_stats,
     map_metrics,
     match_greedy,
+    near_any,
     paired_error,
     precision_recall_curve,
 )
@@ -207,3 +208,12 @@ def test_duplicates_count_true_objects_claimed_by_two_or_more_predictions() -> N
     m = map_metrics(p_lat, p_lon, np.ones(4), t_lat, t_lon)
     assert m.duplicates == 1 and np.isclose(m.objects_per_true, 4 / 3)
     assert m.to_dict()["duplicates"] == 1
+
+
+def test_near_any_is_within_the_radius_of_some_point() -> None:
+    frame = LocalFrame.around(np.array([34.15]), np.array([-118.15]))
+    lat, lon = frame.to_geo(np.array([0.0, 10.0, 100.0]), np.array([0.0, 0.0, 0.0]))
+    to_lat, to_lon = frame.to_geo(np.array([3.9, 104.5]), np.array([0.0, 0.0]))
+    assert near_any(lat, lon, to_lat, to_lon, 4.0).tolist() == [True, False, False]
+    assert near_any(lat, lon, to_lat, to_lon, 4.6).tolist() == [True, False, True]
+    assert near_any(lat, lon, np.zeros(0), np.zeros(0), 4.0).tolist() == [False] * 3

@@ -19,13 +19,13 @@ from typing import TYPE_CHECKING
 import numpy as np
 
 from geograph_cli.errors import DataError
-from geograph_cli.geometry import haversine_m
 from geograph_cli.metrics.geo import (
     MapMetrics,
     Matching,
     PRCurve,
     map_metrics,
     match_greedy,
+    near_any,
     precision_recall_curve,
 )
 
@@ -266,20 +266,10 @@ def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: fl
     if ignore is None:
         return evaluate_map(predicted, truth_set, thresholds, max_dist_m)
     lat, lon = read_ignore_positions(ignore)
-    near = _near_any(lat, lon, predicted.lat, predicted.lon, max(thresholds))
+    near = near_any(lat, lon, predicted.lat, predicted.lon, max(thresholds))
     ev = evaluate_map(predicted, with_ignored(truth_set, lat[near], lon[near]), thresholds,
                       max_dist_m)
     k = int(near.sum())
     metrics = replace(ev.metrics, n_true=ev.metrics.n_true - k,
                       n_difficult=ev.metrics.n_difficult - k)
     return replace(ev, metrics=metrics, ignored_positions=k)
-
-
-def _near_any(lat: np.ndarray, lon: np.ndarray, to_lat: np.ndarray, to_lon: np.ndarray,
-              radius_m: float) -> np.ndarray:
-    """(len(lat),) whether each point lies within radius_m (haversine metres) of any of
-    (to_lat, to_lon)."""
-    if len(lat) == 0 or len(to_lat) == 0:
-        return np.zeros(len(lat), dtype=bool)
-    return np.array([np.min(haversine_m(a, o, to_lat, to_lon)) <= radius_m
-                     for a, o in zip(lat, lon, strict=True)], dtype=bool)

@@ -311,6 +311,28 @@ def count_duplicates(pred_lat: np.ndarray, pred_lon: np.ndarray, true_lat: np.nd
     return int(np.sum(np.bincount(near, minlength=len(true_lat)) >= 2))
 
 
+def near_any(lat: np.ndarray, lon: np.ndarray, to_lat: np.ndarray, to_lon: np.ndarray,
+             radius_m: float) -> np.ndarray:
+    """(len(lat),) bool: whether each point lies within radius_m (haversine metres) of any
+    point of (to_lat, to_lon); candidates from a KD-tree in a local frame, as matching."""
+    lat, lon = _as_1d("lat", lat), _as_1d("lon", lon)
+    to_lat, to_lon = _as_1d("to_lat", to_lat), _as_1d("to_lon", to_lon)
+    out = np.zeros(len(lat), dtype=bool)
+    if len(lat) == 0 or len(to_lat) == 0:
+        return out
+    frame = LocalFrame.around(np.concatenate([lat, to_lat]), np.concatenate([lon, to_lon]))
+    te, tn = frame.to_local(to_lat, to_lon)
+    pe, pn = frame.to_local(lat, lon)
+    tree = cKDTree(np.column_stack([np.atleast_1d(te), np.atleast_1d(tn)]))
+    near = tree.query_ball_point(np.column_stack([np.atleast_1d(pe), np.atleast_1d(pn)]),
+                                 r=radius_m * _RADIUS_PAD + 0.01)
+    for i, cand in enumerate(near):
+        if cand:
+            out[i] = bool(np.min(haversine_m(lat[i], lon[i], to_lat[cand], to_lon[cand]))
+                          <= radius_m)
+    return out
+
+
 def precision_recall_curve(matching: Matching, pred_score: np.ndarray) -> PRCurve:
     """Precision/recall as the score threshold falls, for one matching (ignored skipped)."""
     pred_score = _as_1d("pred_score", pred_score)
