@@ -347,7 +347,9 @@ def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTabl
     # The cut is taken over the whole map's objects at once, so tiles and torchrun ranks
     # (which assemble here) drop the same objects as one piece.
     cuts = class_score_cuts(fused.score[keep], fused.class_index[keep], options.min_score)
-    cut = np.array([cuts.get(int(c), 0.0) for c in fused.class_index])
+    cut = np.zeros(len(fused.score))
+    for c, value in cuts.items():
+        cut[fused.class_index == c] = value
     low = keep & (fused.score < cut)
     stats.few_views_dropped = int((~keep).sum())
     stats.low_score_dropped = int(low.sum())
