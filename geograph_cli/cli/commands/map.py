@@ -63,9 +63,9 @@ def _min_score(text: str) -> float | None:
     try:
         value = float(text)
     except ValueError:
-        value = float("nan")
-    if not 0.0 <= value <= 1.0:
-        raise UsageError(f"--min-score must be 'auto' or a number in [0, 1] (got {text!r})")
+        raise UsageError(f"--min-score must be 'auto' or a number between 0 and 1 "
+                         f"(got {text!r})") from None
+    fraction("--min-score", value)
     return value
 
 
