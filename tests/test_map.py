@@ -303,3 +303,22 @@ def test_a_failed_adjustment_keeps_the_gps_poses_and_says_so(noisy_street, tmp_p
     assert any("refine:" in m and "GPS poses" in m for m in messages)
     assert result.camera_shift_m is not None and not result.camera_shift_m.any()
     np.testing.assert_allclose(result.fused.east, plain.fused.east)
+
+
+def test_a_tree_association_split_in_two_is_joined_again(street, tmp_path) -> None:
+    run = TruthRun(street, views=4)
+    ids, views = np.unique(run.instance, return_counts=True)
+    tree = int(ids[np.argmax(views)])
+    rows = np.flatnonzero(run.instance == tree)
+    assert len(rows) >= 4
+    # The oracle scorer now sees the tree's later views as another object.
+    run.instance = run.instance.copy()
+    run.instance[rows[len(rows) // 2:]] = run.instance.max() + 1
+    split = run.run(tmp_path / "split", min_views=1, min_score=0.0, join_radius_m=0.0)
+    joined = run.run(tmp_path / "joined", min_views=1, min_score=0.0)
+    assert len(split.fused.east) == len(ids) + 1
+    assert len(joined.fused.east) == len(ids)
+    assert joined.stats.joined_objects == 1 and joined.stats.join_released == 0
+    owner = joined.labels[rows]
+    assert np.all(owner == owner[0]) and owner[0] >= 0
+    assert joined.fused.n_views[owner[0]] == len(rows)

@@ -220,6 +220,7 @@ def test_existing_out_without_overwrite_exits_2_before_work(cli, city, tmp_path)
         (["--views", "0"], "--views"),
         (["--limit", "0"], "--limit"),
         (["--merge-radius", "-1"], "--merge-radius"),
+        (["--join-radius", "-0.5"], "--join-radius"),
         (["--association-rounds", "0"], "--association-rounds"),
         (["--min-score", "high"], "--min-score"),
         (["--min-score", "1.2"], "--min-score"),

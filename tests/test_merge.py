@@ -5,7 +5,12 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from geograph_cli.mapping.merge import fuse_objects, merge_scene_objects, view_covariance
+from geograph_cli.mapping.merge import (
+    fuse_objects,
+    join_split_objects,
+    merge_scene_objects,
+    view_covariance,
+)
 
 
 def _street(n_cams: int = 12, spacing: float = 10.0, rng_seed: int = 0):
@@ -106,3 +111,81 @@ def test_view_covariance_axes() -> None:
     assert cov[1, 1] == pytest.approx(1.0)
     assert cov[0, 0] == pytest.approx((np.radians(1.0) * 10) ** 2)
     assert cov[0, 1] == pytest.approx(0.0, abs=1e-12)
+
+
+def _bearings(cams: np.ndarray, target: np.ndarray) -> np.ndarray:
+    d = target - cams
+    return np.degrees(np.arctan2(d[:, 0], d[:, 1]))
+
+
+def test_join_makes_one_object_of_a_tree_split_between_two_runs_of_cameras() -> None:
+    # A tree at (0, 6) seen by cameras 0-5; association gave cameras 0-2 one object and
+    # 3-5 another, 0.8 m apart. A second tree 8 m on is whole.
+    cams = np.stack([np.arange(6) * 4.0 - 10.0, np.zeros(6)], axis=1)
+    tree, other = np.array([0.0, 6.0]), np.array([8.0, 6.0])
+    det_cam = np.concatenate([cams, cams])
+    det_image = np.concatenate([np.arange(6), np.arange(6)])
+    det_bearing = np.concatenate([_bearings(cams, tree), _bearings(cams, other)])
+    labels = np.array([1, 1, 1, 2, 2, 2, 0, 0, 0, 0, 0, 0])
+    obj_pos = np.array([other, tree + [-0.4, 0.0], tree + [0.4, 0.0]])
+    out = join_split_objects(labels, obj_pos, np.zeros(3, int), det_image, det_cam,
+                             det_bearing, 2.0)
+    assert np.array_equal(out, [1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0])
+    # Off, or farther apart than the radius, nothing changes.
+    for radius in (0.0, 0.5):
+        assert np.array_equal(join_split_objects(labels, obj_pos, np.zeros(3, int), det_image,
+                                                 det_cam, det_bearing, radius), labels)
+    # Objects of two classes are never one.
+    assert np.array_equal(join_split_objects(labels, obj_pos, np.array([0, 0, 1]), det_image,
+                                             det_cam, det_bearing, 2.0), labels)
+
+
+def test_join_keeps_the_better_detection_of_an_image_both_parts_saw() -> None:
+    # Both parts hold a detection of image 2: the one pointing at the tree stays, the
+    # other (a box on something 3 m to the side) leaves.
+    cams = np.stack([np.arange(5) * 4.0 - 8.0, np.zeros(5)], axis=1)
+    tree = np.array([0.0, 7.0])
+    det_image = np.array([0, 1, 2, 2, 3, 4])
+    det_cam = cams[det_image]
+    det_bearing = _bearings(det_cam, tree)
+    det_bearing[3] = _bearings(cams[2:3], tree + [3.0, 0.0])[0]
+    labels = np.array([0, 0, 0, 1, 1, 1])
+    obj_pos = np.array([tree + [0.0, -0.5], tree + [0.0, 0.5]])
+    out = join_split_objects(labels, obj_pos, np.zeros(2, int), det_image, det_cam,
+                             det_bearing, 2.0)
+    assert np.array_equal(out, [0, 0, 0, -1, 0, 0])
+    # Cannot-link holds in the joined object: one detection per image.
+    kept = out >= 0
+    assert len(np.unique(det_image[kept])) == kept.sum()
+
+
+def test_join_leaves_two_things_seen_together_apart() -> None:
+    # Two signs on one pole, 0.6 m apart, both seen in every one of four images: two
+    # objects, however close.
+    cams = np.stack([np.arange(4) * 5.0 - 7.5, np.zeros(4)], axis=1)
+    a, b = np.array([0.0, 5.0]), np.array([0.6, 5.0])
+    det_image = np.concatenate([np.arange(4), np.arange(4)])
+    det_cam = cams[det_image]
+    det_bearing = np.concatenate([_bearings(cams, a), _bearings(cams, b)])
+    labels = np.array([0, 0, 0, 0, 1, 1, 1, 1])
+    out = join_split_objects(labels, np.stack([a, b]), np.zeros(2, int), det_image, det_cam,
+                             det_bearing, 2.0)
+    assert np.array_equal(out, labels)
+
+
+def test_join_judges_groups_not_pairs() -> None:
+    # A and C are two things seen together in all their images; B, between them and seen
+    # apart from both, joins one of them, and A and C still never become one object.
+    cams = np.stack([np.arange(8) * 3.0, np.zeros(8)], axis=1)
+    pos = np.array([[0.0, 6.0], [0.9, 6.0], [1.8, 6.0]])
+    det_image = np.array([0, 1, 2, 3, 4, 5, 0, 1, 2, 3])
+    labels = np.array([0, 0, 0, 0, 1, 1, 2, 2, 2, 2])
+    det_cam = cams[det_image]
+    det_bearing = _bearings(det_cam, pos[labels])
+    out = join_split_objects(labels, pos, np.zeros(3, int), det_image, det_cam, det_bearing,
+                             2.0)
+    assert out.max() == 1  # B joined one of them
+    assert out[0] != out[6]  # A and C stay apart
+    for k in range(out.max() + 1):
+        imgs = det_image[out == k]
+        assert len(np.unique(imgs)) == len(imgs)

@@ -139,6 +139,9 @@ def map_summary_table(stats: MapStats, out_files: list[Path]) -> Table:
         table.add_row("scenes of one image", str(stats.single_view_scenes))
     table.add_row("detections", str(stats.detections))
     table.add_row("objects", str(stats.objects))
+    if stats.joined_objects:
+        table.add_row("joined: split objects", f"{stats.joined_objects} "
+                      f"({stats.join_released} detection(s) left)")
     if stats.few_views_dropped:
         table.add_row("dropped: too few views", str(stats.few_views_dropped))
     if stats.score_cut:

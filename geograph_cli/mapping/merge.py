@@ -204,3 +204,75 @@ def merge_and_fuse(groups: list[np.ndarray], group_score: np.ndarray, table: Det
     fused = fuse_objects(labels, places.pos, places.cam, places.bearing_deg, table.score,
                          table.label, table.image)
     return labels, fused
+
+
+def join_split_objects(labels: np.ndarray, obj_pos: np.ndarray, obj_class: np.ndarray,
+                       det_image: np.ndarray, det_cam: np.ndarray, det_bearing_deg: np.ndarray,
+                       radius_m: float, max_shared: float = 0.5) -> np.ndarray:
+    """Objects that association split, joined: new labels (N,), objects renumbered 0..k-1.
+
+    Two objects of one class whose (view-weighted) centres lie within radius_m are one
+    object when they are seen together in at most max_shared of the images of the smaller
+    (two different things side by side, a sign under another or two crowns, are seen
+    together in most of their images; one tree split in two is not), closest pairs
+    first, each join judged on the groups as they stand. Where a joined object has two
+    detections in one image, the one whose bearing misses the joined centre least stays
+    and the other leaves (label -1). labels (N,) object per detection (-1 none); obj_pos
+    (K, 2) metres; obj_class (K,); det_image (N,); det_cam (N, 2) metres; det_bearing_deg
+    (N,) clockwise from north.
+    """
+    labels = np.asarray(labels, dtype=np.int64)
+    k = len(obj_pos)
+    if k < 2 or radius_m <= 0:
+        return labels
+    pairs = cKDTree(obj_pos).query_pairs(radius_m, output_type="ndarray")
+    pairs = pairs[obj_class[pairs[:, 0]] == obj_class[pairs[:, 1]]] if len(pairs) else pairs
+    if not len(pairs):
+        return labels
+    has = labels >= 0
+    images = [set() for _ in range(k)]
+    for obj, img in zip(labels[has].tolist(), det_image[has].tolist(), strict=True):
+        images[obj].add(img)
+    weight = np.array([max(len(s), 1) for s in images], dtype=float)
+    centre = obj_pos.astype(float) * weight[:, None]  # running sums: centre / weight
+    parent = np.arange(k)
+
+    def find(a: int) -> int:
+        while parent[a] != a:
+            parent[a] = parent[parent[a]]
+            a = int(parent[a])
+        return a
+
+    dist = np.linalg.norm(obj_pos[pairs[:, 0]] - obj_pos[pairs[:, 1]], axis=1)
+    joined = False
+    for a, b in pairs[np.argsort(dist, kind="stable")].tolist():
+        ra, rb = find(a), find(b)
+        if ra == rb:
+            continue
+        gap = np.linalg.norm(centre[ra] / weight[ra] - centre[rb] / weight[rb])
+        shared = len(images[ra] & images[rb])
+        if gap > radius_m or shared > max_shared * min(len(images[ra]), len(images[rb])):
+            continue
+        parent[rb] = ra
+        images[ra] |= images[rb]
+        centre[ra] += centre[rb]
+        weight[ra] += weight[rb]
+        joined = True
+    if not joined:
+        return labels
+    root = np.array([find(i) for i in range(k)])
+    out = np.where(has, root[np.maximum(labels, 0)], -1)
+    # In an image the joined object saw twice, the detection nearer its centre in bearing
+    # stays: the other is the neighbour or the second box that split it.
+    rows = np.flatnonzero(out >= 0)
+    target = centre[out[rows]] / weight[out[rows], None]
+    d = target - det_cam[rows]
+    miss = np.abs((np.degrees(np.arctan2(d[:, 0], d[:, 1])) - det_bearing_deg[rows]
+                   + 180.0) % 360.0 - 180.0)
+    order = np.lexsort((miss, det_image[rows], out[rows]))
+    key = np.stack([out[rows][order], det_image[rows][order]], axis=1)
+    repeat = np.r_[False, np.all(key[1:] == key[:-1], axis=1)]
+    out[rows[order[repeat]]] = -1
+    _, dense = np.unique(out[out >= 0], return_inverse=True)
+    out[out >= 0] = dense
+    return out.astype(np.int64)

@@ -34,7 +34,7 @@ RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
                    "tile_size_m", "tile_margin_m", "min_views", "min_score", "object_score",
                    "refine", "gps_sigma_m", "heading_sigma_deg", "edges", "nested_overlap",
-                   "association_rounds", "register", "smooth_track")
+                   "association_rounds", "register", "smooth_track", "join_radius_m")
 
 
 @dataclass(frozen=True)
@@ -61,7 +61,9 @@ class MapOptions:
     process and under torchrun) or 'scenes' (each scene
     alone, then scene objects merged within merge_radius_m); max_nodes caps the detections
     of one window or scene (the GNN is quadratic in them). Objects seen in fewer than
-    min_views images are dropped, then those scoring under min_score (None: under
+    min_views images are dropped (after objects of one class within join_radius_m that
+    are seldom seen together are joined, mapping.merge.join_split_objects; 0: none),
+    then those scoring under min_score (None: under
     evidence.MIN_SCORE_SHARE x the median score of the map's objects of their class;
     0 keeps all).
     object_score: 'evidence' (detection scores x views seen
@@ -101,6 +103,7 @@ class MapOptions:
     tile_margin_m: float | None = None
     min_views: int = 2
     min_score: float | None = None
+    join_radius_m: float = 2.0
     object_score: str = "evidence"
     refine: bool = True
     edges: str = "mean"
@@ -195,6 +198,8 @@ class MapStats:
     refine_outliers: int = 0
     few_views_dropped: int = 0  # objects seen in fewer than min_views images
     low_score_dropped: int = 0  # objects under the score cut
+    joined_objects: int = 0  # objects absorbed by a split object's other part
+    join_released: int = 0  # detections that left a joined object (its image twice)
     score_cut: dict[str, float] = field(default_factory=dict)  # class -> the cut applied
     nested_duplicates: int = 0
     capped: int = 0

@@ -41,7 +41,12 @@ from geograph_cli.mapping.detect import DetectionTable, MapImages, nested_duplic
 from geograph_cli.mapping.evidence import class_score_cuts, drop_objects, score_by_evidence
 from geograph_cli.mapping.global_association import CameraSet, labels_from_objects
 from geograph_cli.mapping.localize import DetectionPlaces
-from geograph_cli.mapping.merge import FusedObjects, fuse_objects, merge_and_fuse
+from geograph_cli.mapping.merge import (
+    FusedObjects,
+    fuse_objects,
+    join_split_objects,
+    merge_and_fuse,
+)
 from geograph_cli.mapping.options import MapOptions, MapStats
 from geograph_cli.mapping.refine import RefineError, gps_sigma_hint, refine_map
 from geograph_cli.mapping.register import RegisterOptions, register_cameras
@@ -255,11 +260,14 @@ def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
         progress.end("refine", f"cameras moved {stats.camera_shift_m:.2f} m on average, "
                                f"{stats.refine_outliers} outlier detection(s)")
     progress.begin("merge")
+    labels, fused = join_stage(labels, fused, table, places, options, stats)
     labels, fused = evidence_stage(labels, fused, table, places, images, ok, frame, classes,
                                    options, stats, None if shifts is None else shifts[0])
     stats.add_time("merge", time.perf_counter() - t1)
     stats.objects = len(fused.east)
-    progress.end("merge", f"{stats.objects} object(s) ({stats.few_views_dropped} seen in "
+    joined = (f"{stats.joined_objects} split object(s) joined, " if stats.joined_objects
+              else "")
+    progress.end("merge", f"{stats.objects} object(s) ({joined}{stats.few_views_dropped} seen in "
                           f"fewer than {options.min_views} image(s) and "
                           f"{stats.low_score_dropped} scoring under "
                           f"{stats.score_cut_text()} dropped)")
@@ -321,6 +329,41 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
     unc = np.where(np.isfinite(unc), unc, refit.uncertainty_m)
     refit = replace(refit, east=obj[:, 0].copy(), north=obj[:, 1].copy(), uncertainty_m=unc)
     return kept, refit, new_places, (refined.camera_shift_m, refined.heading_shift_deg)
+
+
+def join_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
+               places: DetectionPlaces, options: MapOptions, stats: MapStats
+               ) -> tuple[np.ndarray, FusedObjects]:
+    """Objects that association split, joined within options.join_radius_m
+    (merge.join_split_objects, on the refined places); stats counts the objects absorbed
+    and the detections that left. Objects not joined keep their rows (refined position and
+    uncertainty); joined ones are fused again from their views. Returns labels (N,) and
+    objects."""
+    if options.join_radius_m <= 0 or len(fused.east) < 2:
+        return labels, fused
+    pos = np.stack([fused.east, fused.north], axis=1)
+    new = join_split_objects(labels, pos, fused.class_index, table.image, places.cam,
+                             places.bearing_deg, options.join_radius_m)
+    if np.array_equal(new, labels):
+        return labels, fused
+    has = new >= 0
+    n_new = int(new.max()) + 1 if has.any() else 0
+    old = np.maximum(labels, 0)
+    lowest = np.full(n_new, len(fused.east))
+    highest = np.full(n_new, -1)
+    np.minimum.at(lowest, new[has], old[has])
+    np.maximum.at(highest, new[has], old[has])
+    size_new = np.bincount(new[has], minlength=n_new)
+    size_old = np.bincount(labels[labels >= 0], minlength=len(fused.east))
+    same = (lowest == highest) & (size_new == size_old[np.minimum(lowest, len(size_old) - 1)])
+    refit = fuse_objects(new, places.pos, places.cam, places.bearing_deg, table.score,
+                         table.label, table.image)
+    kept = fused.take(lowest[same])
+    for name in ("east", "north", "uncertainty_m", "score", "triangulated"):
+        getattr(refit, name)[same] = getattr(kept, name)
+    stats.joined_objects = len(fused.east) - n_new
+    stats.join_released = int(np.sum((labels >= 0) & ~has))
+    return new, refit
 
 
 def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,

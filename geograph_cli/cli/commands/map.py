@@ -71,7 +71,7 @@ def _min_score(text: str) -> float | None:
 
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
-              limit: int | None, merge_radius: float) -> None:
+              limit: int | None, merge_radius: float, join_radius: float) -> None:
     positive("--batch-size", batch_size)
     if workers < 0:
         raise UsageError(f"--workers must not be negative (got {workers})")
@@ -83,6 +83,8 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
             positive(name, value)
     if not merge_radius >= 0:
         raise UsageError(f"--merge-radius must not be negative (got {merge_radius})")
+    if not join_radius >= 0:
+        raise UsageError(f"--join-radius must not be negative (got {join_radius})")
     from geograph_cli.export.vector import check_suffix
 
     check_suffix(out, "--out")
@@ -140,8 +142,13 @@ def map_command(
     split: str = typer.Option(None, "--split", metavar="SPLIT",
                               help="Only images / scenes of this split."),
     merge_radius: float = typer.Option(1.5, "--merge-radius",
-                                       help="Same-class objects closer than this (metres) "
-                                            "are one."),
+                                       help="Scenes association: same-class scene objects "
+                                            "closer than this (metres) are one."),
+    join_radius: float = typer.Option(
+        2.0, "--join-radius",
+        help="After refinement, join objects of one class closer than this (metres) that "
+             "are seen together in at most half the images of the smaller: one object "
+             "split by association (two things side by side are seen together). 0: off."),
     cluster: Cluster | None = typer.Option(None, "--cluster",
                                            help="Edge clustering (default: the model's)."),
     association: Association = typer.Option(
@@ -221,7 +228,8 @@ def map_command(
                                         "100,000,000 = 100 Mpx)."),
 ) -> None:
     """Detect, associate and localise objects in every scene, then merge them into one map."""
-    _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius)
+    _validate(out, batch_size, workers, score_thr, edge_thr, radius, views, limit, merge_radius,
+              join_radius)
     _validate_association(window_radius, tile_size, tile_margin, min_views, max_nodes)
     min_score_value = _min_score(min_score)
     if not 0.0 < nested_overlap <= 1.0:
@@ -258,6 +266,7 @@ def map_command(
         resume=resume, overwrite=overwrite, association=association,
         window_radius_m=window_radius, edge_aggregate=edge_aggregate, tile_size_m=tile_size,
         tile_margin_m=tile_margin, min_views=min_views, min_score=min_score_value,
+        join_radius_m=join_radius,
         max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
         association_rounds=association_rounds, register=register,
