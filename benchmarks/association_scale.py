@@ -6,7 +6,8 @@ detection now and then; a detection's per-view position is its tree's true posit
 from the camera's noisy GPS (σ 2 m per axis, shared by the camera's detections) with a
 10 % range error. The GNN is replaced by a fixed scorer (p = exp(-d² / 2·(3 m)²) of the
 two per-view positions), so the figures are the association's own cost: windows, edge
-aggregation, sparse cannot-link clustering, fusion and evidence scores, tile by tile.
+aggregation, sparse cannot-link clustering, fusion, the join of split objects
+(``geograph map --join-radius``, mapping.merge.join_and_refit) and evidence scores, tile by tile.
 
 Run: python benchmarks/association_scale.py [--cameras 1000 10000 100000] [--tile 500]
 Target: 100,000 cameras in < 10 min and < 4 GB, time per camera flat (±30 %).
@@ -93,7 +94,7 @@ def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
         associate_map,
         labels_from_objects,
     )
-    from geograph_cli.mapping.merge import fuse_objects
+    from geograph_cli.mapping.merge import JOIN_RADIUS_M, fuse_objects, join_and_refit
 
     city = street_city(cameras)
     t0 = time.perf_counter()
@@ -110,6 +111,12 @@ def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
     fused = fuse_objects(labels, city["det_pos"], cam, bearing, city["det_score"],
                          np.zeros(len(labels), np.int64), city["det_image"])
     t2 = time.perf_counter()
+    n_before = len(fused.east)
+    joined = join_and_refit(labels, fused, city["det_pos"], cam, bearing, city["det_score"],
+                            np.zeros(len(labels), np.int64), city["det_image"],
+                            JOIN_RADIUS_M)
+    labels, fused = joined.labels, joined.fused
+    t_join = time.perf_counter()
     pos = np.stack([fused.east, fused.north], 1)
     rng_m = visible_range_m(labels, city["det_image"], cam, pos)
     expected = expected_views(pos, cams.pos, cams.heading_deg, np.full(n_cam, 360.0), rng_m)
@@ -120,9 +127,10 @@ def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
     trees_seen = len(np.unique(true[true >= 0]))
     multi = int((fused.n_views >= 2).sum())
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    queue.put({"cameras": n_cam, "detections": len(labels), "objects": len(objects),
+    queue.put({"cameras": n_cam, "detections": len(labels), "objects": len(fused.east),
                "objects_2views": multi, "trees_seen": trees_seen,
-               "associate_s": t1 - t0, "fuse_s": t2 - t1, "score_s": t3 - t2,
+               "associate_s": t1 - t0, "fuse_s": t2 - t1, "join_s": t_join - t2,
+               "joined": n_before - len(fused.east), "score_s": t3 - t_join,
                "mean_score": float(score.mean()) if len(score) else 0.0,
                "peak_mb": peak / 1e6 if sys.platform == "darwin" else peak * 1024 / 1e6})
 
@@ -132,19 +140,20 @@ def main() -> None:
     parser.add_argument("--cameras", type=int, nargs="+", default=[1000, 10000, 100000])
     parser.add_argument("--tile", type=float, default=500.0, help="tile side, metres")
     args = parser.parse_args()
-    print("| cameras | detections | objects (≥2 views) | trees seen | associate s | fuse s "
-          "| score s | total s | ms per camera | peak MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| cameras | detections | objects (≥2 views) | joined | trees seen | associate s "
+          "| fuse s | join s | score s | total s | ms per camera | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.cameras:
         queue: mp.Queue = mp.Queue()
         proc = mp.Process(target=run, args=(n, args.tile, queue))  # fresh process: own RSS
         proc.start()
         r = queue.get()
         proc.join()
-        total = r["associate_s"] + r["fuse_s"] + r["score_s"]
+        total = r["associate_s"] + r["fuse_s"] + r["join_s"] + r["score_s"]
         print(f"| {r['cameras']:,} | {r['detections']:,} | {r['objects']:,} "
-              f"({r['objects_2views']:,}) | {r['trees_seen']:,} | {r['associate_s']:.1f} "
-              f"| {r['fuse_s']:.1f} | {r['score_s']:.1f} | {total:.1f} "
+              f"({r['objects_2views']:,}) | {r['joined']:,} | {r['trees_seen']:,} "
+              f"| {r['associate_s']:.1f} | {r['fuse_s']:.1f} | {r['join_s']:.1f} "
+              f"| {r['score_s']:.1f} | {total:.1f} "
               f"| {1000 * total / r['cameras']:.2f} | {r['peak_mb']:.0f} |", flush=True)
 
 

@@ -19,6 +19,12 @@ from scipy.spatial import cKDTree
 
 from geograph_cli.geometry import triangulate_rays
 
+# Objects of one class nearer than this that are seldom seen together are one object that
+# association split (join_split_objects): kerb trees stand 4 m apart or more, and one tree's
+# two halves lie within their own uncertainty of each other after refinement. Measured at
+# 1.5-3 m on the fresh cities (README, Results, "Split objects joined").
+JOIN_RADIUS_M = 2.0
+
 if TYPE_CHECKING:
     from geograph_cli.mapping.detect import DetectionTable
     from geograph_cli.mapping.localize import DetectionPlaces
@@ -276,3 +282,51 @@ def join_split_objects(labels: np.ndarray, obj_pos: np.ndarray, obj_class: np.nd
     _, dense = np.unique(out[out >= 0], return_inverse=True)
     out[out >= 0] = dense
     return out.astype(np.int64)
+
+
+@dataclass
+class JoinedObjects:
+    """labels (N,) and fused objects after join_and_refit; released: detections that left
+    their object (its image held twice)."""
+
+    labels: np.ndarray
+    fused: FusedObjects
+    released: int
+
+
+def join_and_refit(labels: np.ndarray, fused: FusedObjects, det_pos: np.ndarray,
+                   det_cam: np.ndarray, det_bearing_deg: np.ndarray, det_score: np.ndarray,
+                   det_class: np.ndarray, det_image: np.ndarray, radius_m: float
+                   ) -> JoinedObjects:
+    """join_split_objects on fused's positions, then only the joined objects fused again
+    from their views (fuse_objects); the others keep their rows (a refined position and
+    its uncertainty stay). Arrays per detection (N,), positions (N, 2) metres."""
+    if radius_m <= 0 or len(fused.east) < 2:
+        return JoinedObjects(labels, fused, 0)
+    pos = np.stack([fused.east, fused.north], axis=1)
+    new = join_split_objects(labels, pos, fused.class_index, det_image, det_cam,
+                             det_bearing_deg, radius_m)
+    if np.array_equal(new, labels):
+        return JoinedObjects(labels, fused, 0)
+    has = new >= 0
+    n_new = int(new.max()) + 1 if has.any() else 0
+    n_old = len(fused.east)
+    old = np.maximum(labels, 0)
+    lowest = np.full(n_new, n_old)
+    highest = np.full(n_new, -1)
+    np.minimum.at(lowest, new[has], old[has])
+    np.maximum.at(highest, new[has], old[has])
+    size_new = np.bincount(new[has], minlength=n_new)
+    size_old = np.bincount(labels[labels >= 0], minlength=n_old)
+    lowest = np.minimum(lowest, n_old - 1)
+    same = (lowest == highest) & (size_new == size_old[lowest])  # an old object, whole
+    out = fused.take(lowest)
+    changed = np.flatnonzero(~same)
+    rows = np.flatnonzero(has & ~same[np.maximum(new, 0)])
+    part = fuse_objects(np.searchsorted(changed, new[rows]), det_pos[rows], det_cam[rows],
+                        det_bearing_deg[rows], det_score[rows], det_class[rows],
+                        det_image[rows])
+    for f in fields(part):
+        if getattr(part, f.name) is not None:
+            getattr(out, f.name)[changed] = getattr(part, f.name)
+    return JoinedObjects(new, out, int(np.sum((labels >= 0) & ~has)))

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
+from geograph_cli.mapping.merge import JOIN_RADIUS_M
 from geograph_cli.model.geograph import GeoGraphConfig
 
 STAGES = ("read", "detect", "associate", "refine", "merge", "write")
@@ -103,7 +104,7 @@ class MapOptions:
     tile_margin_m: float | None = None
     min_views: int = 2
     min_score: float | None = None
-    join_radius_m: float = 2.0
+    join_radius_m: float = JOIN_RADIUS_M
     object_score: str = "evidence"
     refine: bool = True
     edges: str = "mean"

@@ -44,7 +44,7 @@ from geograph_cli.mapping.localize import DetectionPlaces
 from geograph_cli.mapping.merge import (
     FusedObjects,
     fuse_objects,
-    join_split_objects,
+    join_and_refit,
     merge_and_fuse,
 )
 from geograph_cli.mapping.options import MapOptions, MapStats
@@ -334,36 +334,14 @@ def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
 def join_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                places: DetectionPlaces, options: MapOptions, stats: MapStats
                ) -> tuple[np.ndarray, FusedObjects]:
-    """Objects that association split, joined within options.join_radius_m
-    (merge.join_split_objects, on the refined places); stats counts the objects absorbed
-    and the detections that left. Objects not joined keep their rows (refined position and
-    uncertainty); joined ones are fused again from their views. Returns labels (N,) and
-    objects."""
-    if options.join_radius_m <= 0 or len(fused.east) < 2:
-        return labels, fused
-    pos = np.stack([fused.east, fused.north], axis=1)
-    new = join_split_objects(labels, pos, fused.class_index, table.image, places.cam,
-                             places.bearing_deg, options.join_radius_m)
-    if np.array_equal(new, labels):
-        return labels, fused
-    has = new >= 0
-    n_new = int(new.max()) + 1 if has.any() else 0
-    old = np.maximum(labels, 0)
-    lowest = np.full(n_new, len(fused.east))
-    highest = np.full(n_new, -1)
-    np.minimum.at(lowest, new[has], old[has])
-    np.maximum.at(highest, new[has], old[has])
-    size_new = np.bincount(new[has], minlength=n_new)
-    size_old = np.bincount(labels[labels >= 0], minlength=len(fused.east))
-    same = (lowest == highest) & (size_new == size_old[np.minimum(lowest, len(size_old) - 1)])
-    refit = fuse_objects(new, places.pos, places.cam, places.bearing_deg, table.score,
-                         table.label, table.image)
-    kept = fused.take(lowest[same])
-    for name in ("east", "north", "uncertainty_m", "score", "triangulated"):
-        getattr(refit, name)[same] = getattr(kept, name)
-    stats.joined_objects = len(fused.east) - n_new
-    stats.join_released = int(np.sum((labels >= 0) & ~has))
-    return new, refit
+    """Objects that association split, joined within options.join_radius_m on the
+    (refined) places (merge.join_and_refit); stats counts the objects absorbed and the
+    detections that left. Returns labels (N,) and objects."""
+    joined = join_and_refit(labels, fused, places.pos, places.cam, places.bearing_deg,
+                            table.score, table.label, table.image, options.join_radius_m)
+    stats.joined_objects = len(fused.east) - len(joined.fused.east)
+    stats.join_released = joined.released
+    return joined.labels, joined.fused
 
 
 def evidence_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
