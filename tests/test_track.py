@@ -13,6 +13,7 @@ from geograph_cli.mapping.run import track_smoothed
 from geograph_cli.mapping.track import (
     TrackOptions,
     gps_drives,
+    half_window_for,
     natural_order,
     smooth_tracks,
     smoothed_images,
@@ -184,3 +185,27 @@ def test_cameras_sharing_one_fix_move_together() -> None:
     both = smooth_tracks(rig, names, SIGMA_M)
     np.testing.assert_allclose(both.shift_m[0::2], single.shift_m, atol=1e-9)
     np.testing.assert_allclose(both.shift_m[1::2], single.shift_m, atol=1e-9)
+
+
+def test_the_window_grows_with_the_gps_sigma() -> None:
+    # 5 cameras at the 2 m the default window was chosen at; never shorter for worse GPS.
+    assert half_window_for(2.0) == 2
+    assert half_window_for(5.0) == 3 and half_window_for(1.0) == 1
+    sigmas = np.linspace(0.2, 20.0, 200)
+    widths = [half_window_for(s) for s in sigmas]
+    assert all(a <= b for a, b in zip(widths, widths[1:], strict=False))
+    assert min(widths) >= 1
+
+
+def test_noisier_fixes_on_a_straight_drive_gain_from_the_longer_window() -> None:
+    # At GPS sigma 5 m a straight, evenly driven street is estimated better by the window
+    # the sigma picks (7) than by the 5 chosen at 2 m; the default picks it by itself.
+    pos = _drive(n=400)
+    noisy = pos + np.random.default_rng(3).normal(0.0, 5.0, pos.shape)
+    errors = {}
+    for name, options in (("auto", None), ("five", TrackOptions(half_window=2)),
+                          ("seven", TrackOptions(half_window=3))):
+        track = smooth_tracks(noisy, _names(len(pos)), 5.0, options)
+        errors[name] = float(np.linalg.norm(noisy + track.shift_m - pos, axis=1).mean())
+    assert errors["auto"] == errors["seven"]
+    assert errors["seven"] < 0.95 * errors["five"]

@@ -41,19 +41,36 @@ from geograph_cli.mapping.detect import MapImages
 @dataclass(frozen=True)
 class TrackOptions:
     """half_window: cameras on each side of a centred window (every window holds
-    2 * half_window + 1, fewer at a track's ends); min_points: the fewest cameras a line
+    2 * half_window + 1, fewer at a track's ends; None: half_window_for the GPS sigma);
+    min_points: the fewest cameras a line
     is fitted to; max_step_m: a longer GPS step between consecutive cameras ends a track
     (or step_spacings times the cameras' median spacing, where that is longer: drives
     photographed every 20-30 m);
     max_residual_sigmas: the largest RMS miss per axis of a window's line, in GPS sigmas;
     max_shift_sigmas: the longest move of a camera, in GPS sigmas."""
 
-    half_window: int = 2
+    half_window: int | None = None
     min_points: int = 4
     max_step_m: float = 25.0
     step_spacings: float = 2.5
     max_residual_sigmas: float = 3.0
     max_shift_sigmas: float = 4.0
+
+
+# The window of 5 cameras was chosen at GPS sigma 2 m (README, Results, "Track smoothing").
+REFERENCE_SIGMA_M = 2.0
+REFERENCE_WINDOW = 5
+
+
+def half_window_for(sigma_gps_m: float) -> int:
+    """Cameras on each side of the centred window at a GPS sigma (m per axis).
+
+    A line through n fixes errs by sigma^2 / n (noise) plus a bias that grows as n^4 where
+    the drive bends or its speed changes; their sum is least at n proportional to
+    sigma^(2/5). Scaled from 5 cameras at 2 m: 5 up to 3.1 m, 7 up to 6.5 m, then 9.
+    """
+    n = REFERENCE_WINDOW * (max(sigma_gps_m, 1e-3) / REFERENCE_SIGMA_M) ** 0.4
+    return max(1, int(round((n - 1.0) / 2.0)))
 
 
 @dataclass
@@ -248,6 +265,8 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     drive's), and the GPS sigma per axis -> the shift of each camera onto its track
     (module notes)."""
     options = options or TrackOptions()
+    if options.half_window is None:
+        options = replace(options, half_window=half_window_for(sigma_gps_m))
     pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
     m = len(pos)
     if m == 0:

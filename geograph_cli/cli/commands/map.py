@@ -203,12 +203,14 @@ def map_command(
     smooth_track: bool = typer.Option(
         True, "--smooth-track/--no-smooth-track",
         help="Smooth the GPS fixes along each drive (a straight line through every 5 "
-             "consecutive cameras) before anything uses them; the drive order is the "
-             "images' names where they are one, else rebuilt from the GPS. Turn it off for "
-             "positions already good to a metre (surveyed, Street View)."),
+             "consecutive cameras at --gps-sigma 2; 3 at 1, 7 at 4-6) before anything uses "
+             "them; the drive order is the images' names where they are one, else rebuilt "
+             "from the GPS. Turn it off for positions already good to a metre (surveyed, "
+             "Street View)."),
     gps_sigma: float = typer.Option(
         2.0, "--gps-sigma",
-        help="GPS error of a camera, metres per axis (track smoothing, refine, --register)."),
+        help="GPS error of a camera, metres per axis (the track smoothing's window, refine, "
+             "--register)."),
     heading_sigma: float = typer.Option(
         2.0, "--heading-sigma", help="Compass error of a camera, degrees (refine, --register)."),
     object_score: ObjectScore = typer.Option(
