@@ -14,7 +14,7 @@ error of its cameras stays in all of it; the column is that error's length, aver
 the objects seen twice.
 
 Run: python benchmarks/refine_map.py [--cameras 96] [--noise 2,2 5,5] [--seed 21]
-         [--range-sigma 0.3 0.1]
+         [--range-sigma 0.3 0.1] [--street-cameras 24 48 96]
 """
 
 from __future__ import annotations
@@ -32,12 +32,13 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
 
-def synth(root: Path, cameras: int, gps: float, heading: float, seed: int) -> Path:
+def synth(root: Path, cameras: int, gps: float, heading: float, seed: int,
+          street_cameras: int = 24) -> Path:
     """A prepared synthetic city (no distractors, one split) under root/data."""
     for args in (["synth", str(root / "world"), "--cameras", str(cameras), "--width", "1024",
                   "--height", "512", "--seed", str(seed), "--gps-noise", str(gps),
                   "--heading-noise", str(heading), "--distractors", "0", "--val-fraction",
-                  "0", "--test-fraction", "0"],
+                  "0", "--test-fraction", "0", "--street-cameras", str(street_cameras)],
                  ["prepare", str(root / "world"), "--out", str(root / "data")]):
         subprocess.run([sys.executable, "-m", "geograph_cli", *args], check=True,
                        stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -130,13 +131,17 @@ def main() -> None:
     ap.add_argument("--noise", nargs="+", default=["2,2", "5,5"],
                     help="GPS sigma (m), heading sigma (deg) pairs")
     ap.add_argument("--seed", type=int, default=21)
+    ap.add_argument("--street-cameras", type=int, nargs="+", default=[24],
+                    help="cameras per street (geograph synth --street-cameras): a street is "
+                         "one block, held by its own GPS")
     ap.add_argument("--range-sigma", type=float, nargs="+", default=[0.3],
                     help="range prior sigmas, fractions of the range (0.3: the map's)")
     args = ap.parse_args()
-    print("| GPS / heading σ | range σ | objects (≥2 views) | object error before → after: "
-          "mean / median / p90 (m) | blocks | gauge (m) | camera error before → after: "
-          "mean / p90 (m) | heading error before → after: mean / p90 (°) | refine s |")
-    print("|---|---|---|---|---|---|---|---|---|")
+    print("| GPS / heading σ | cameras per street | range σ | objects (≥2 views) "
+          "| object error before → after: mean / median / p90 (m) | blocks | gauge (m) "
+          "| camera error before → after: mean / p90 (m) "
+          "| heading error before → after: mean / p90 (°) | refine s |")
+    print("|---|---|---|---|---|---|---|---|---|---|")
 
     def f(a: np.ndarray) -> str:
         return f"{a.mean():.2f} / {np.median(a):.2f} / {np.quantile(a, 0.9):.2f}"
@@ -146,15 +151,17 @@ def main() -> None:
 
     for pair in args.noise:
         gps, heading = (float(v) for v in pair.split(","))
-        with tempfile.TemporaryDirectory() as tmp:
-            data = synth(Path(tmp), args.cameras, gps, heading, args.seed)
-            for range_sigma in args.range_sigma:
-                r = run(data, range_sigma)
-                print(f"| {gps:g} m / {heading:g}° | {range_sigma:g} | {r['objects']} "
-                      f"({r['seen_twice']}) | {f(r['obj_before'])} → {f(r['obj_after'])} | "
-                      f"{r['blocks']} | {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
-                      f"{g(r['cam_after'])} | {g(r['head_before'])} → {g(r['head_after'])} | "
-                      f"{r['seconds']:.1f} |", flush=True)
+        for street in args.street_cameras:
+            with tempfile.TemporaryDirectory() as tmp:
+                data = synth(Path(tmp), args.cameras, gps, heading, args.seed, street)
+                for range_sigma in args.range_sigma:
+                    r = run(data, range_sigma)
+                    print(f"| {gps:g} m / {heading:g}° | {street} | {range_sigma:g} "
+                          f"| {r['objects']} "
+                          f"({r['seen_twice']}) | {f(r['obj_before'])} → {f(r['obj_after'])} "
+                          f"| {r['blocks']} | {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
+                          f"{g(r['cam_after'])} | {g(r['head_before'])} → "
+                          f"{g(r['head_after'])} | {r['seconds']:.1f} |", flush=True)
 
 
 if __name__ == "__main__":

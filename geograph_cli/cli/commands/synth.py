@@ -72,6 +72,9 @@ def synth(
     max_range: float = typer.Option(70.0, "--max-range",
                                     help="Objects farther than this from a camera (metres) are "
                                          "not drawn in its view."),
+    street_cameras: int = typer.Option(
+        24, "--street-cameras",
+        help="Cameras along each street (one drive); no two streets see a common object."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace a non-empty OUT."),
 ) -> None:
     """Write a synthetic city: images from true poses, annotations with noisy poses, truth."""
@@ -96,6 +99,9 @@ def synth(
     if not 1 <= quality <= 100:
         raise UsageError(f"--quality must lie between 1 and 100 (got {quality})")
     validate.positive("--max-range", max_range)
+    if street_cameras < SynthConfig.scene_size:
+        raise UsageError(f"--street-cameras must be at least {SynthConfig.scene_size}, one "
+                         f"scene (got {street_cameras})")
     lat_lon = parse_origin(origin)
     if not overwrite:
         validate.output_dir(out, overwrite=False)
@@ -106,7 +112,7 @@ def synth(
                          tree_density=density, sign_density=sign_density,
                          distractor_fraction=distractors, val_fraction=val_fraction,
                          test_fraction=test_fraction, origin=lat_lon, jpeg_quality=quality,
-                         max_range_m=max_range)
+                         max_range_m=max_range, cameras_per_street=street_cameras)
     with count_bar("synth", total=cameras, eta=True) as update:
         summary = generate_city(config, out, update, overwrite=overwrite)
     splits = ", ".join(f"{k} {v}" for k, v in summary.split_images.items())
