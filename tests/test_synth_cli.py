@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 SMALL = ("--cameras", "4", "--width", "64", "--height", "32")
@@ -48,6 +49,7 @@ def test_dashcam_kind_and_fov(cli, tmp_path: Path) -> None:
     (("--quality", "0"), "--quality"),
     (("--fov", "180"), "--fov"),
     (("--max-range", "0"), "--max-range"),
+    (("--street-cameras", "3"), "--street-cameras"),
 ])
 def test_bad_arguments_exit_2_with_one_line_naming_the_option(cli, tmp_path: Path,
                                                               args: tuple[str, ...],
@@ -89,3 +91,17 @@ def test_help_has_an_example(cli) -> None:
     assert res.code == 0
     assert "Example: geograph synth" in res.stdout
     assert "--gps-noise" in res.stdout and "--overwrite" in res.stdout
+
+
+def test_street_cameras_sets_how_many_cameras_share_a_street(cli, tmp_path: Path) -> None:
+    # 16 cameras, 8 to a street: two streets, each its own drive (far apart).
+    out = tmp_path / "w"
+    res = cli("synth", out, "--cameras", "16", "--width", "64", "--height", "32",
+              "--street-cameras", "8", "--val-fraction", "0", "--test-fraction", "0")
+    assert res.code == 0, res.stderr
+    assert json.loads((out / "synth.json").read_text())["parameters"]["cameras_per_street"] == 8
+    rows = (out / "truth" / "cameras.csv").read_text().splitlines()[1:]
+    lat = np.array([float(r.split(",")[1]) for r in rows])
+    lon = np.array([float(r.split(",")[2]) for r in rows])
+    step_m = np.hypot(np.diff(lat) * 111_000, np.diff(lon) * 92_000)
+    assert len(rows) == 16 and int((step_m > 25).sum()) == 1  # one jump: two streets
