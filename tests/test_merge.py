@@ -7,6 +7,7 @@ import pytest
 
 from geograph_cli.mapping.merge import (
     fuse_objects,
+    join_and_refit,
     join_split_objects,
     merge_scene_objects,
     view_covariance,
@@ -189,3 +190,31 @@ def test_join_judges_groups_not_pairs() -> None:
     for k in range(out.max() + 1):
         imgs = det_image[out == k]
         assert len(np.unique(imgs)) == len(imgs)
+
+
+def test_join_and_refit_keeps_the_rows_of_objects_it_did_not_join() -> None:
+    cams = np.stack([np.arange(6) * 4.0 - 10.0, np.zeros(6)], axis=1)
+    tree, other = np.array([0.0, 6.0]), np.array([8.0, 6.0])
+    det_cam = np.concatenate([cams, cams])
+    det_image = np.concatenate([np.arange(6), np.arange(6)])
+    det_bearing = np.concatenate([_bearings(cams, tree), _bearings(cams, other)])
+    det_pos = np.concatenate([np.tile(tree, (6, 1)), np.tile(other, (6, 1))])
+    labels = np.array([1, 1, 1, 2, 2, 2, 0, 0, 0, 0, 0, 0])
+    score = np.full(12, 0.8)
+    fused = fuse_objects(labels, det_pos, det_cam, det_bearing, score, np.zeros(12, int),
+                         det_image)
+    # Refinement placed the whole tree 0.1 m off its views; the join must not undo that.
+    fused.east[0] += 0.1
+    fused.uncertainty_m[0] = 0.123
+    fused.east[1] -= 0.4
+    fused.east[2] += 0.4
+    out = join_and_refit(labels, fused, det_pos, det_cam, det_bearing, score,
+                         np.zeros(12, int), det_image, 2.0)
+    assert out.released == 0 and len(out.fused.east) == 2
+    assert out.fused.east[0] == fused.east[0] and out.fused.uncertainty_m[0] == 0.123
+    assert out.fused.n_views[1] == 6
+    assert np.hypot(out.fused.east[1] - tree[0], out.fused.north[1] - tree[1]) < 0.05
+    # Nothing within the radius: the same labels and objects come back.
+    same = join_and_refit(labels, fused, det_pos, det_cam, det_bearing, score,
+                          np.zeros(12, int), det_image, 0.3)
+    assert same.labels is labels and same.fused is fused
