@@ -119,16 +119,25 @@ def _bearings(cams: np.ndarray, target: np.ndarray) -> np.ndarray:
     return np.degrees(np.arctan2(d[:, 0], d[:, 1]))
 
 
-def test_join_makes_one_object_of_a_tree_split_between_two_runs_of_cameras() -> None:
-    # A tree at (0, 6) seen by cameras 0-5; association gave cameras 0-2 one object and
-    # 3-5 another, 0.8 m apart. A second tree 8 m on is whole.
+TREE, OTHER = np.array([0.0, 6.0]), np.array([8.0, 6.0])
+# Cameras 0-5 see both trees; association gave the tree's views from cameras 0-2 object 1
+# and from 3-5 object 2; the other tree (object 0) is whole.
+SPLIT_LABELS = np.array([1, 1, 1, 2, 2, 2, 0, 0, 0, 0, 0, 0])
+
+
+def _split_street() -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(det_cam (12, 2) m, det_image (12,), det_bearing (12,) deg): six cameras 4 m apart
+    along y = 0, each seeing TREE then (rows 6-11) OTHER."""
     cams = np.stack([np.arange(6) * 4.0 - 10.0, np.zeros(6)], axis=1)
-    tree, other = np.array([0.0, 6.0]), np.array([8.0, 6.0])
-    det_cam = np.concatenate([cams, cams])
-    det_image = np.concatenate([np.arange(6), np.arange(6)])
-    det_bearing = np.concatenate([_bearings(cams, tree), _bearings(cams, other)])
-    labels = np.array([1, 1, 1, 2, 2, 2, 0, 0, 0, 0, 0, 0])
-    obj_pos = np.array([other, tree + [-0.4, 0.0], tree + [0.4, 0.0]])
+    det_bearing = np.concatenate([_bearings(cams, TREE), _bearings(cams, OTHER)])
+    return np.concatenate([cams, cams]), np.concatenate([np.arange(6), np.arange(6)]), det_bearing
+
+
+def test_join_makes_one_object_of_a_tree_split_between_two_runs_of_cameras() -> None:
+    # The split halves lie 0.8 m apart; the other tree is 8 m on.
+    det_cam, det_image, det_bearing = _split_street()
+    labels = SPLIT_LABELS
+    obj_pos = np.array([OTHER, TREE + [-0.4, 0.0], TREE + [0.4, 0.0]])
     out = join_split_objects(labels, obj_pos, np.zeros(3, int), det_image, det_cam,
                              det_bearing, 2.0)
     assert np.array_equal(out, [1, 1, 1, 1, 1, 1, 0, 0, 0, 0, 0, 0])
@@ -193,13 +202,9 @@ def test_join_judges_groups_not_pairs() -> None:
 
 
 def test_join_and_refit_keeps_the_rows_of_objects_it_did_not_join() -> None:
-    cams = np.stack([np.arange(6) * 4.0 - 10.0, np.zeros(6)], axis=1)
-    tree, other = np.array([0.0, 6.0]), np.array([8.0, 6.0])
-    det_cam = np.concatenate([cams, cams])
-    det_image = np.concatenate([np.arange(6), np.arange(6)])
-    det_bearing = np.concatenate([_bearings(cams, tree), _bearings(cams, other)])
-    det_pos = np.concatenate([np.tile(tree, (6, 1)), np.tile(other, (6, 1))])
-    labels = np.array([1, 1, 1, 2, 2, 2, 0, 0, 0, 0, 0, 0])
+    det_cam, det_image, det_bearing = _split_street()
+    det_pos = np.concatenate([np.tile(TREE, (6, 1)), np.tile(OTHER, (6, 1))])
+    labels = SPLIT_LABELS
     score = np.full(12, 0.8)
     fused = fuse_objects(labels, det_pos, det_cam, det_bearing, score, np.zeros(12, int),
                          det_image)
@@ -213,7 +218,7 @@ def test_join_and_refit_keeps_the_rows_of_objects_it_did_not_join() -> None:
     assert out.released == 0 and len(out.fused.east) == 2
     assert out.fused.east[0] == fused.east[0] and out.fused.uncertainty_m[0] == 0.123
     assert out.fused.n_views[1] == 6
-    assert np.hypot(out.fused.east[1] - tree[0], out.fused.north[1] - tree[1]) < 0.05
+    assert np.hypot(out.fused.east[1] - TREE[0], out.fused.north[1] - TREE[1]) < 0.05
     # Nothing within the radius: the same labels and objects come back.
     same = join_and_refit(labels, fused, det_pos, det_cam, det_bearing, score,
                           np.zeros(12, int), det_image, 0.3)
