@@ -114,6 +114,46 @@ def test_sparse_cannot_link_does_not_depend_on_the_order_of_the_edges(seed):
     assert np.array_equal(first, second)
 
 
+@settings(max_examples=30, deadline=None)
+@given(st.integers(0, 10_000))
+def test_sparse_cannot_link_clusters_disjoint_graphs_as_each_alone(seed):
+    # Components are merged one at a time: two graphs side by side (no pair between them)
+    # give each graph's own clustering, whatever order their detections are numbered in.
+    rng = np.random.default_rng(seed)
+    parts = []
+    for _ in range(3):
+        image, p = _random_scores(rng, int(rng.integers(2, 5)), int(rng.integers(1, 4)))
+        a, b = np.triu_indices(len(image), 1)
+        keep = rng.random(len(a)) < 0.7
+        parts.append((image, a[keep], b[keep], p[a, b][keep]))
+    alone = [sparse_cannot_link(len(im), a, b, w, im, 0.5) for im, a, b, w in parts]
+    sizes = [len(im) for im, *_ in parts]
+    start = np.cumsum([0] + sizes[:-1])
+    # Interleave the detections of the three graphs in one numbering.
+    order = rng.permutation(sum(sizes))
+    where = np.empty_like(order)
+    where[order] = np.arange(len(order))
+    image = np.empty(len(order), np.int64)
+    i, j, w = [], [], []
+    for k, (im, a, b, p) in enumerate(parts):
+        ids = where[start[k] + np.arange(len(im))]
+        image[ids] = im + 100 * k
+        i.append(ids[a])
+        j.append(ids[b])
+        w.append(p)
+    together = sparse_cannot_link(len(image), np.concatenate(i), np.concatenate(j),
+                                  np.concatenate(w), image, 0.5)
+    for k, labels in enumerate(alone):
+        ids = where[start[k] + np.arange(sizes[k])]
+        assert _same_partition(together[ids], labels)
+    assert len(np.unique(together)) == sum(len(np.unique(labels)) for labels in alone)
+
+
+def _same_partition(a: np.ndarray, b: np.ndarray) -> bool:
+    pairs = set(zip(a.tolist(), b.tolist(), strict=True))
+    return len(pairs) == len(set(a.tolist())) == len(set(b.tolist()))
+
+
 def test_sparse_cannot_link_refuses_the_chain_that_connected_components_make():
     # Two trees seen from images 0 and 1; one wrong edge (0a-1b) links them in cc.
     image = np.array([0, 0, 1, 1])

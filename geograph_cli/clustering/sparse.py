@@ -81,45 +81,61 @@ def sparse_cannot_link(n: int, edge_i: np.ndarray, edge_j: np.ndarray, edge_p: n
     sums = np.bincount(inverse, weights=p)
     counts = np.bincount(inverse).astype(np.float64)
     lo_u, hi_u = uniq // n, uniq % n
+    # Merges never cross strong components, so each component is merged on its own, its
+    # neighbour maps built just before and dropped just after: the Python objects alive at
+    # once are one component's, which keeps the cost per pair flat as a tile grows (one
+    # heap over a whole tile's pairs cost twice as much per pair at 4 M pairs as at 90 k).
+    by_component = np.argsort(component[lo_u], kind="stable")
+    bounds = np.flatnonzero(np.diff(component[lo_u][by_component])) + 1
+    for part in np.split(by_component, bounds) if len(by_component) else []:
+        _merge_component(lo_u[part], hi_u[part], sums[part], counts[part], parent, image,
+                         threshold)
+    # Resolve chains of merged roots.
+    roots = parent.copy()
+    while True:
+        nxt = roots[roots]
+        if np.array_equal(nxt, roots):
+            break
+        roots = nxt
+    return renumber(roots)
+
+
+def _merge_component(lo: np.ndarray, hi: np.ndarray, sums: np.ndarray, counts: np.ndarray,
+                     parent: np.ndarray, image: np.ndarray, threshold: float) -> None:
+    """Average-linkage merges of one strong component, in place on parent (N,): its unique
+    pairs lo < hi (K,), with the sum and count of their scores (K,)."""
     # neighbours[a][b] = [sum of p, number of scored pairs]; one list shared by both ends.
-    neighbours: list[dict[int, list[float]] | None] = [None] * n
+    neighbours: dict[int, dict[int, list[float]]] = {}
     heap: list[tuple[float, int, int]] = []
-    for a, b, s, c in zip(lo_u.tolist(), hi_u.tolist(), sums.tolist(), counts.tolist(),
+    for a, b, s, c in zip(lo.tolist(), hi.tolist(), sums.tolist(), counts.tolist(),
                           strict=True):
         entry = [s, c]
-        if neighbours[a] is None:
-            neighbours[a] = {}
-        if neighbours[b] is None:
-            neighbours[b] = {}
-        neighbours[a][b] = entry  # type: ignore[index]
-        neighbours[b][a] = entry  # type: ignore[index]
+        neighbours.setdefault(a, {})[b] = entry
+        neighbours.setdefault(b, {})[a] = entry
         if s / c >= threshold:
             heap.append((-s / c, a, b))
     heapq.heapify(heap)
-    images: list[set[int] | None] = [None] * n
+    images: dict[int, set[int]] = {}
     while heap:
         neg_mean, a, b = heapq.heappop(heap)
         if parent[a] != a or parent[b] != b:
             continue
-        na = neighbours[a]
-        entry = None if na is None else na.get(b)
+        entry = neighbours[a].get(b)
         if entry is None or entry[0] / entry[1] != -neg_mean:
             continue  # stale: the pair's mean changed or a side was merged away
-        img_a = images[a] if images[a] is not None else {int(image[a])}
-        img_b = images[b] if images[b] is not None else {int(image[b])}
+        img_a = images.get(a) or {int(image[a])}
+        img_b = images.get(b) or {int(image[b])}
         if img_a & img_b:
             # Images only grow, so these two can never merge: forget their pair.
-            del neighbours[a][b]  # type: ignore[index]
-            del neighbours[b][a]  # type: ignore[index]
+            del neighbours[a][b]
+            del neighbours[b][a]
             continue
-        big, small = (a, b) if len(neighbours[a]) >= len(neighbours[b]) else (b, a)  # type: ignore[arg-type]
-        nb, ns = neighbours[big], neighbours[small]
-        assert nb is not None and ns is not None
+        big, small = (a, b) if len(neighbours[a]) >= len(neighbours[b]) else (b, a)
+        nb, ns = neighbours[big], neighbours.pop(small)
         del nb[small]
         del ns[big]
         for c, e in ns.items():
             nc = neighbours[c]
-            assert nc is not None
             del nc[small]
             mine = nb.get(c)
             if mine is None:
@@ -132,21 +148,12 @@ def sparse_cannot_link(n: int, edge_i: np.ndarray, edge_j: np.ndarray, edge_p: n
             mean = mine[0] / mine[1]
             if mean >= threshold:
                 heapq.heappush(heap, (-mean, min(big, c), max(big, c)))
-        neighbours[small] = None
         if len(img_a) < len(img_b):
             img_a, img_b = img_b, img_a
         img_a |= img_b
         images[big] = img_a
-        images[small] = None
+        images.pop(small, None)
         parent[small] = big
-    # Resolve chains of merged roots.
-    roots = parent.copy()
-    while True:
-        nxt = roots[roots]
-        if np.array_equal(nxt, roots):
-            break
-        roots = nxt
-    return renumber(roots)
 
 
 def cluster_sparse(n: int, edge_i: np.ndarray, edge_j: np.ndarray, edge_p: np.ndarray,
