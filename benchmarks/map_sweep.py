@@ -40,7 +40,7 @@ from geograph_cli.mapping.input import read_map_input
 from geograph_cli.mapping.layers import map_layers
 from geograph_cli.mapping.localize import localise_detections
 from geograph_cli.mapping.options import MapOptions
-from geograph_cli.mapping.run import run_map, track_smoothed
+from geograph_cli.mapping.run import run_map, track_smoothed, with_gps_sigma
 from geograph_cli.mapping.store import PartialStore
 from geograph_cli.model.loading import load_model
 
@@ -83,7 +83,7 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
         knobs.enter_context(mock.patch.object(
             map_run_module, "class_score_cuts",
             partial(class_score_cuts, share=fields.pop("score_share"))))
-    options = MapOptions(**fields).for_model(cfg)
+    options, _ = with_gps_sigma(images, MapOptions(**fields).for_model(cfg))
     images = track_smoothed(images, options)
     if scorer_for is None:
         def scorer_for(table, frame):  # noqa: ANN001, ANN202

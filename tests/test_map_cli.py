@@ -223,6 +223,8 @@ def test_existing_out_without_overwrite_exits_2_before_work(cli, city, tmp_path)
         (["--join-radius", "-0.5"], "--join-radius"),
         (["--association-rounds", "0"], "--association-rounds"),
         (["--min-score", "high"], "--min-score"),
+        (["--gps-sigma", "far"], "--gps-sigma"),
+        (["--gps-sigma", "0"], "--gps-sigma"),
         (["--min-score", "1.2"], "--min-score"),
         (["--cluster", "kmeans"], "--cluster"),
         (["--device", "tpu"], "--device"),

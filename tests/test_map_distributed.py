@@ -217,16 +217,18 @@ def test_two_processes_map_the_same_objects_as_one(street, one_process, tmp_path
     assert "time: exchange" in proc.stdout and "time: refine" in proc.stdout
 
 
-def test_two_processes_with_one_round_map_as_one_process_with_one(street, one_process,
-                                                                  tmp_path) -> None:
-    one = _one_process_map(street, tmp_path / "one1.gpkg", "--association-rounds", "1")
-    proc = _launch(street, tmp_path / "two1.gpkg", "--association-rounds", "1")
+def test_two_processes_with_one_round_map_as_one_process_with_one(street, tmp_path) -> None:
+    # At --gps-sigma 2 the second round changes this street's map (17 objects with one
+    # round, 15 with two), so the default-rounds test above checks what round 2 does on
+    # the ranks (its fixes read as 1 m, where the two rounds agree on this street).
+    sigma = ("--gps-sigma", "2")
+    one = _one_process_map(street, tmp_path / "one1.gpkg", "--association-rounds", "1", *sigma)
+    proc = _launch(street, tmp_path / "two1.gpkg", "--association-rounds", "1", *sigma)
     assert proc.returncode == 0, proc.stderr[-3000:]
     _same_map(one, tmp_path / "two1.gpkg")
-    # The second round changes this street's map (17 objects with one round, 15 with
-    # two), so the default-rounds test above checks what round 2 does on the ranks.
+    two_rounds = _one_process_map(street, tmp_path / "one2.gpkg", *sigma)
     assert len(gpd.read_file(one, layer="objects")) != len(
-        gpd.read_file(one_process, layer="objects"))
+        gpd.read_file(two_rounds, layer="objects"))
 
 
 def test_a_killed_rank_is_completed_by_resume(street, one_process, tmp_path) -> None:

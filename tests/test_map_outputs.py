@@ -59,6 +59,7 @@ def test_meta_table_records_version_model_options_and_command(mapped: Path, city
     assert options["association_rounds"] == 2  # the rounds that ran
     assert options["min_score"] is None and 0.0 <= options["score_cut"]["tree"] <= 1.0
     assert options["join_radius_m"] == 2.0
+    assert options["gps_sigma_m"] == 2.0  # auto, resolved: 6 cameras are too few to read it
     assert meta["source"] == str(city.resolve())
     assert meta["created"][:2] == "20" and "T" in meta["created"]
     assert meta["command_line"].startswith("geograph map ")  # as given, not pytest's argv

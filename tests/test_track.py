@@ -5,13 +5,16 @@ and the map option."""
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.mapping.detect import MapImages
 from geograph_cli.mapping.options import MapOptions
-from geograph_cli.mapping.run import track_smoothed
+from geograph_cli.mapping.run import track_smoothed, with_gps_sigma
 from geograph_cli.mapping.track import (
+    MIN_ESTIMATE_SIGMA_M,
     TrackOptions,
+    estimate_gps_sigma,
     gps_drives,
     half_window_for,
     natural_order,
@@ -209,3 +212,55 @@ def test_noisier_fixes_on_a_straight_drive_gain_from_the_longer_window() -> None
         errors[name] = float(np.linalg.norm(noisy + track.shift_m - pos, axis=1).mean())
     assert errors["auto"] == errors["seven"]
     assert errors["seven"] < 0.95 * errors["five"]
+
+
+def _grid_drive(per_leg: int = 30, step_m: float = 10.0) -> np.ndarray:
+    """(3 * per_leg, 2) one drive east, then north, then west: two corners."""
+    legs, start = [], np.zeros(2)
+    for heading in ([1.0, 0.0], [0.0, 1.0], [-1.0, 0.0]):
+        leg = start + np.arange(per_leg)[:, None] * step_m * np.array(heading)
+        legs.append(leg)
+        start = leg[-1] + step_m * np.array(heading)
+    return np.concatenate(legs)
+
+
+def test_the_gps_sigma_is_read_from_the_drives() -> None:
+    # Independent fixes of a known sigma along a drive with two corners: read within 15 %,
+    # the same after a rigid shift of every fix; rig cameras on one fix count once.
+    truth = _grid_drive()
+    for sigma in (0.5, 2.0, 5.0):
+        found = []
+        for seed in range(5):
+            noisy = truth + np.random.default_rng(seed).normal(0.0, sigma, truth.shape)
+            estimate = estimate_gps_sigma(noisy, _names(len(noisy)))
+            assert estimate is not None and estimate.windows >= 70
+            shifted = estimate_gps_sigma(noisy + [350.0, -120.0], _names(len(noisy)))
+            assert shifted is not None
+            assert abs(shifted.sigma_m - estimate.sigma_m) < 1e-6
+            rig = estimate_gps_sigma(np.repeat(noisy, 2, axis=0), _names(2 * len(noisy)))
+            assert rig is not None and abs(rig.sigma_m - estimate.sigma_m) < 1e-6
+            found.append(estimate.sigma_m)
+        assert abs(np.mean(found) / sigma - 1.0) < 0.15, (sigma, found)
+
+
+def test_exact_fixes_read_as_the_floor_and_scattered_photos_as_unknown() -> None:
+    exact = estimate_gps_sigma(_grid_drive(), _names(90))
+    assert exact is not None and exact.sigma_m == MIN_ESTIMATE_SIGMA_M
+    # Photos 200 m apart and more are no drive: nothing to read.
+    scattered = np.random.default_rng(0).uniform(0.0, 5000.0, (40, 2))
+    assert estimate_gps_sigma(scattered, _names(40)) is None
+    assert estimate_gps_sigma(_drive(n=4), _names(4)) is None
+
+
+def test_the_map_options_take_the_sigma_read_or_given() -> None:
+    noisy = _grid_drive() + np.random.default_rng(1).normal(0.0, 4.0, (90, 2))
+    images = _images(noisy)
+    given, note = with_gps_sigma(images, MapOptions(gps_sigma_m=3.0))
+    assert given.gps_sigma_m == 3.0 and note is None
+    read, note = with_gps_sigma(images, MapOptions(gps_sigma_m=None))
+    assert read.gps_sigma_m is not None and 3.2 < read.gps_sigma_m < 4.8
+    assert note is not None and "read from the drives" in note
+    default, note = with_gps_sigma(_images(noisy[:3]), MapOptions(gps_sigma_m=None))
+    assert default.gps_sigma_m == 2.0 and note is not None and "--gps-sigma" in note
+    with pytest.raises(ValueError, match="with_gps_sigma"):
+        track_smoothed(images, MapOptions(gps_sigma_m=None))

@@ -261,8 +261,9 @@ def map_split(data: Path, model: Path, out_map: Path, log: Log, split: str | Non
         def issue(self, message: str) -> None:
             log(message)
 
+    # gps_sigma_m None: read from the drives, as `geograph map` does by default.
     options = MapOptions(workers=0, split=split, device="cpu", all_cores=False,
-                         overwrite=True)
+                         overwrite=True, gps_sigma_m=None)
     if edges is not None:
         options = replace(options, edges=edges)
     done = map_run(data, model, out_map, options, Logged())

@@ -30,6 +30,10 @@ WINDOW_EDGE_THRESHOLD = 0.25
 DEFAULT_ASSOCIATION_ROUNDS = 2
 
 
+# The GPS sigma (m per axis) where it is neither given nor read from drives.
+DEFAULT_GPS_SIGMA_M = 2.0
+
+
 # The settings that change the map; a resumed run must share them with the interrupted one.
 RESULT_SETTINGS = ("score_thr", "nms_iou", "edge_thr", "cluster", "merge_radius_m", "classes",
                    "association", "window_radius_m", "edge_aggregate", "max_nodes",
@@ -70,12 +74,14 @@ class MapOptions:
     object_score: 'evidence' (detection scores x views seen
     against views expected x ray consistency, mapping.evidence) or 'detections' (the mean
     detection score alone). refine: cameras and objects adjusted together after
-    association (mapping.refine) with GPS sigma gps_sigma_m (m per axis) and compass sigma
-    heading_sigma_deg; register: round 1's geometry on cameras registered on each other
-    first (mapping.register, see registers); smooth_track: cameras' GPS fixes smoothed
-    along their drive (the image names' order where that is one, else an order rebuilt
-    from the GPS) as they are read, before anything uses them (mapping.track). edges:
-    where pair scores come from: 'gnn' (the model), 'geometry' (per-view positions alone,
+    association (mapping.refine) with GPS sigma gps_sigma_m (m per axis; None: estimated
+    from the drives as the images are read, mapping.track.estimate_gps_sigma, else
+    DEFAULT_GPS_SIGMA_M) and compass sigma heading_sigma_deg; register: round 1's
+    geometry on cameras registered on each other first (mapping.register, see
+    registers); smooth_track: cameras' GPS fixes smoothed along their drive (the image
+    names' order where that is one, else an order rebuilt from the GPS) as they are read,
+    before anything uses them (mapping.track). edges: where pair scores come from: 'gnn'
+    (the model), 'geometry' (per-view positions alone,
     mapping.associate.GeometryEdgeScorer), or their 'mean' or 'max'. nested_overlap: a
     box covered this much (intersection over its area) by a higher-scoring box of its
     class in its image is dropped before association (1: none).
@@ -112,7 +118,7 @@ class MapOptions:
     association_rounds: int | None = None
     register: bool = False
     smooth_track: bool = True
-    gps_sigma_m: float = 2.0
+    gps_sigma_m: float | None = DEFAULT_GPS_SIGMA_M
     heading_sigma_deg: float = 2.0
     split: str | None = None
     limit: int | None = None

@@ -47,7 +47,7 @@ from geograph_cli.mapping.merge import (
     join_and_refit,
     merge_and_fuse,
 )
-from geograph_cli.mapping.options import MapOptions, MapStats
+from geograph_cli.mapping.options import DEFAULT_GPS_SIGMA_M, MapOptions, MapStats
 from geograph_cli.mapping.refine import RefineError, gps_sigma_hint, refine_map
 from geograph_cli.mapping.register import RegisterOptions, register_cameras
 from geograph_cli.mapping.result import MapResult
@@ -60,7 +60,7 @@ from geograph_cli.mapping.tiled_refine import (
     refine_tiles,
 )
 from geograph_cli.mapping.tiles import Tile
-from geograph_cli.mapping.track import smoothed_images
+from geograph_cli.mapping.track import estimate_gps_sigma, smoothed_images
 
 Issue = Callable[[str], None]
 
@@ -121,6 +121,9 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     issue = issue or (lambda message: None)
     progress = progress or MapProgress()
     options = options.for_model()  # edge_thr / cluster left None: GeoGraphConfig's defaults
+    if options.gps_sigma_m is None:
+        raise ValueError("options.gps_sigma_m is None: set it with with_gps_sigma on the "
+                         "fixes as read, before the track smoothing")
     frame = map_frame(images)
     table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
     stats.mapped_images = int(ok.sum())
@@ -493,6 +496,9 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
         progress.issue(f"{item.path}: {item.reason}")
     require_images(inputs, src)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
+    options, sigma_note = with_gps_sigma(images, options)
+    if sigma_note is not None:
+        progress.note(f"note: {sigma_note}")
     images = track_smoothed(images, options, stats)
     stats.add_time("read", time.perf_counter() - t0)
     order = "the image names" if stats.smooth_by_names else "their GPS"
@@ -504,12 +510,34 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     return MapSetup(loaded, options, keep_labels, inputs, images, stats, backend, dev)
 
 
+def with_gps_sigma(images: MapImages, options: MapOptions) -> tuple[MapOptions, str | None]:
+    """The options with gps_sigma_m set: as given, or (None) estimated from how the
+    images' GPS fixes scatter along their drives (mapping.track.estimate_gps_sigma), else
+    DEFAULT_GPS_SIGMA_M; and a line saying which, for the user (None where given)."""
+    if options.gps_sigma_m is not None:
+        return options, None
+    frame = LocalFrame.around(images.lat, images.lon)
+    east, north = frame.to_local(images.lat, images.lon)
+    pos = np.stack([np.atleast_1d(east), np.atleast_1d(north)], axis=1).reshape(-1, 2)
+    estimate = estimate_gps_sigma(pos, images.ids)
+    if estimate is None:
+        return (replace(options, gps_sigma_m=DEFAULT_GPS_SIGMA_M),
+                f"GPS error taken as {DEFAULT_GPS_SIGMA_M:g} m per axis (too few cameras "
+                "along drives to read it; --gps-sigma to give it)")
+    sigma = round(estimate.sigma_m, 2)
+    return (replace(options, gps_sigma_m=sigma),
+            f"GPS error read from the drives: {sigma:g} m per axis ({estimate.windows} "
+            "stretches of 5 cameras; --gps-sigma to give it)")
+
+
 def track_smoothed(images: MapImages, options: MapOptions, stats: MapStats | None = None
                    ) -> MapImages:
     """The images the map works from: with options.smooth_track their GPS fixes smoothed
     along their drives (mapping.track); stats gets how many moved and how far."""
     if not options.smooth_track:
         return images
+    if options.gps_sigma_m is None:
+        raise ValueError("options.gps_sigma_m is None: set it with with_gps_sigma first")
     images, track = smoothed_images(images, options.gps_sigma_m)
     if stats is not None and track.smoothed.any():
         stats.smoothed = int(track.smoothed.sum())

@@ -259,6 +259,23 @@ def _smooth_series(values: np.ndarray, segment: np.ndarray, sigma: float,
     return fit, np.isfinite(best)
 
 
+def _stations(pos: np.ndarray, names: Sequence[str]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Cameras that share one fix (a rig's cameras, one GPS) are one place on the drive, a
+    station named by the first of its images: for positions (M, 2) metres and names (M,),
+    each station's first camera (S,), each camera's station (M,) and the stations in the
+    natural order of their names (S,)."""
+    m = len(pos)
+    _, first, station = np.unique(np.round(pos / 0.01), axis=0, return_index=True,
+                                  return_inverse=True)
+    station = station.reshape(-1)
+    rank = np.empty(m, dtype=np.int64)
+    rank[natural_order(list(names))] = np.arange(m)
+    lead = np.full(len(first), m)
+    np.minimum.at(lead, station, rank)  # each station's first image in name order
+    return first, station, np.argsort(lead)
+
+
 def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
                   options: TrackOptions | None = None) -> TrackSmoothing:
     """Cameras' GPS positions (M, 2) metres, image names (M,) (their order, if it is a
@@ -268,33 +285,75 @@ def smooth_tracks(pos_m: np.ndarray, names: Sequence[str], sigma_gps_m: float,
     if options.half_window is None:
         options = replace(options, half_window=half_window_for(sigma_gps_m))
     pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
-    m = len(pos)
-    if m == 0:
+    if len(pos) == 0:
         return TrackSmoothing(np.zeros((0, 2)), np.zeros(0, dtype=bool))
-    # Cameras that share one fix (a rig's cameras, one GPS) are one place on the drive:
-    # smoothed as one station, named by the first of its images.
-    _, first, station = np.unique(np.round(pos / 0.01), axis=0, return_index=True,
-                                  return_inverse=True)
-    station = station.reshape(-1)
-    names = list(names)
-    ordered = natural_order(names)
-    rank = np.empty(m, dtype=np.int64)
-    rank[ordered] = np.arange(m)
-    lead = np.full(len(first), m)
-    np.minimum.at(lead, station, rank)  # each station's first image in name order
+    first, station, name_order = _stations(pos, names)
     st_pos = pos[first]
     n = len(st_pos)
     shift = np.zeros((n, 2))
     smoothed = np.zeros(n, dtype=bool)
     by_names = True
     if n >= max(options.min_points, 3) and options.half_window >= 1:
-        order, segment, by_names = drive_order(st_pos, np.argsort(lead),
+        order, segment, by_names = drive_order(st_pos, name_order,
                                                longest_step_m(st_pos, options))
         track = st_pos[order]
         fit, done = _smooth_series(track, segment, sigma_gps_m, options)
         shift[order] = fit - track
         smoothed[order] = done
     return TrackSmoothing(shift[station], smoothed[station], by_names)
+
+
+@dataclass(frozen=True)
+class GpsSigmaEstimate:
+    """sigma_m: the GPS error per axis (m) the drives show; windows: how many lines of
+    ESTIMATE_CAMERAS cameras it was read from."""
+
+    sigma_m: float
+    windows: int
+
+
+# Lines through 5 consecutive cameras: short enough that a street is straight along them,
+# long enough that each miss has 6 degrees of freedom.
+ESTIMATE_CAMERAS = 5
+MIN_ESTIMATE_WINDOWS = 8
+# A step longer than this between consecutive cameras is not a drive to read the GPS from
+# (drives are photographed every 2-30 m; photos hundreds of metres apart fit any line).
+ESTIMATE_MAX_STEP_M = 40.0
+# Fixes surveyed to centimetres read as a sigma of almost 0, which no prior can use.
+MIN_ESTIMATE_SIGMA_M = 0.1
+
+
+def estimate_gps_sigma(pos_m: np.ndarray, names: Sequence[str]) -> GpsSigmaEstimate | None:
+    """The GPS error per axis of cameras (M, 2) metres along drives (names (M,) as in
+    smooth_tracks), from how far their fixes miss straight lines through ESTIMATE_CAMERAS
+    consecutive cameras no more than ESTIMATE_MAX_STEP_M apart; None where fewer than
+    MIN_ESTIMATE_WINDOWS such lines fit (no drives: scattered photos).
+
+    With independent fixes of sigma per axis, a line's RMS miss squared is
+    sigma^2 chi2_k / k with k = 2 (n - 2) degrees of freedom, so sigma^2 is the median of
+    the squared misses over the chi2_k median / k. The median keeps corners, whose lines
+    miss by far more, from counting. An error shared by consecutive fixes (a slow drift)
+    does not show: this is the error of a camera relative to its neighbours, which is
+    what smoothing and refinement can correct.
+    """
+    from scipy.stats import chi2
+
+    pos = np.asarray(pos_m, dtype=float).reshape(-1, 2)
+    if len(pos) < ESTIMATE_CAMERAS:
+        return None
+    first, _, name_order = _stations(pos, names)
+    st_pos = pos[first]
+    if len(st_pos) < ESTIMATE_CAMERAS:
+        return None
+    order, segment, _ = drive_order(st_pos, name_order, ESTIMATE_MAX_STEP_M)
+    h = ESTIMATE_CAMERAS // 2
+    _, rms, _, full = _window_fits(st_pos[order], segment, np.arange(-h, h + 1),
+                                   ESTIMATE_CAMERAS)
+    if int(full.sum()) < MIN_ESTIMATE_WINDOWS:
+        return None
+    dof = 2 * (ESTIMATE_CAMERAS - 2)
+    sigma = float(np.sqrt(np.median(rms[full] ** 2) / (chi2.median(dof) / dof)))
+    return GpsSigmaEstimate(max(sigma, MIN_ESTIMATE_SIGMA_M), int(full.sum()))
 
 
 def smoothed_images(images: MapImages, sigma_gps_m: float,

@@ -69,6 +69,19 @@ def _min_score(text: str) -> float | None:
     return value
 
 
+def _gps_sigma(text: str) -> float | None:
+    """--gps-sigma as MapOptions.gps_sigma_m: 'auto' is None, else a positive number."""
+    if text.strip().lower() == "auto":
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        raise UsageError(f"--gps-sigma must be 'auto' or a positive number of metres "
+                         f"(got {text!r})") from None
+    positive("--gps-sigma", value)
+    return value
+
+
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
               edge_thr: float | None, radius: float | None, views: int | None,
               limit: int | None, merge_radius: float, join_radius: float) -> None:
@@ -207,10 +220,11 @@ def map_command(
              "them; the drive order is the images' names where they are one, else rebuilt "
              "from the GPS. Turn it off for positions already good to a metre (surveyed, "
              "Street View)."),
-    gps_sigma: float = typer.Option(
-        2.0, "--gps-sigma",
+    gps_sigma: str = typer.Option(
+        "auto", "--gps-sigma", metavar="auto|METRES",
         help="GPS error of a camera, metres per axis (the track smoothing's window, refine, "
-             "--register)."),
+             "--register). auto: read from how the fixes scatter about straight lines "
+             "through 5 consecutive cameras of each drive (2 where there are no drives)."),
     heading_sigma: float = typer.Option(
         2.0, "--heading-sigma", help="Compass error of a camera, degrees (refine, --register)."),
     object_score: ObjectScore = typer.Option(
@@ -238,7 +252,7 @@ def map_command(
         raise UsageError(f"--nested-overlap must lie in (0, 1] (got {nested_overlap})")
     if association_rounds is not None:
         positive("--association-rounds", association_rounds)
-    positive("--gps-sigma", gps_sigma)
+    gps_sigma_value = _gps_sigma(gps_sigma)
     positive("--heading-sigma", heading_sigma)
     existing_path("SRC", src)
     if max_pixels <= 0:
@@ -272,7 +286,7 @@ def map_command(
         max_nodes=max_nodes,
         object_score=object_score, refine=refine, edges=edges, nested_overlap=nested_overlap,
         association_rounds=association_rounds, register=register,
-        smooth_track=smooth_track, gps_sigma_m=gps_sigma,
+        smooth_track=smooth_track, gps_sigma_m=gps_sigma_value,
         heading_sigma_deg=heading_sigma, max_pixels=max_pixels,
         command_line=command_line())
     why_one = options.one_round_reason()
