@@ -9,6 +9,10 @@ two per-view positions), so the figures are the association's own cost: windows,
 aggregation, sparse cannot-link clustering, fusion, the join of split objects
 (``geograph map --join-radius``, mapping.merge.join_and_refit) and evidence scores, tile by tile.
 
+Each size runs in a fresh process (its own peak RSS), after a 1,000-camera city in that
+process: the ratio of the two times per camera is measured at one moment, where the
+machine's speed drifts between runs.
+
 Run: python benchmarks/association_scale.py [--cameras 1000 10000 100000] [--tile 500]
 Target: 100,000 cameras in < 10 min and < 4 GB, time per camera flat (±30 %).
 """
@@ -81,7 +85,9 @@ def distance_scorer(det_pos: np.ndarray, sigma_m: float = 3.0):  # type: ignore[
     return score
 
 
-def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
+def timed_pipeline(city: dict[str, np.ndarray], tile_m: float) -> dict[str, float]:
+    """Association, fusion, join and evidence scores of one city: seconds per step and
+    the map's counts."""
     from geograph_cli.mapping.evidence import (
         evidence_score,
         expected_views,
@@ -96,7 +102,6 @@ def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
     )
     from geograph_cli.mapping.merge import JOIN_RADIUS_M, fuse_objects, join_and_refit
 
-    city = street_city(cameras)
     t0 = time.perf_counter()
     n_cam = len(city["cam_gps"])
     cams = CameraSet(city["cam_gps"], np.zeros(n_cam), np.zeros(n_cam, bool))
@@ -124,15 +129,29 @@ def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
                            ray_residuals_m(labels, cam, bearing, pos))
     t3 = time.perf_counter()
     true = city["det_tree"]
-    trees_seen = len(np.unique(true[true >= 0]))
-    multi = int((fused.n_views >= 2).sum())
+    return {"cameras": n_cam, "detections": len(labels), "objects": len(fused.east),
+            "objects_2views": int((fused.n_views >= 2).sum()),
+            "trees_seen": len(np.unique(true[true >= 0])),
+            "associate_s": t1 - t0, "fuse_s": t2 - t1, "join_s": t_join - t2,
+            "joined": n_before - len(fused.east), "score_s": t3 - t_join,
+            "mean_score": float(score.mean()) if len(score) else 0.0}
+
+
+def run(cameras: int, tile_m: float, queue: mp.Queue) -> None:
+    # A 1,000-camera city first, in the same process just before: the machine's speed
+    # drifts by tens of per cent over minutes, and the ratio of the two per-camera times
+    # is what "flat" means, measured at one moment.
+    timed_pipeline(street_city(200), tile_m)  # warm-up: first calls, lazy imports
+    reference = timed_pipeline(street_city(1000), tile_m)
+    result = timed_pipeline(street_city(cameras), tile_m)
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
-    queue.put({"cameras": n_cam, "detections": len(labels), "objects": len(fused.east),
-               "objects_2views": multi, "trees_seen": trees_seen,
-               "associate_s": t1 - t0, "fuse_s": t2 - t1, "join_s": t_join - t2,
-               "joined": n_before - len(fused.east), "score_s": t3 - t_join,
-               "mean_score": float(score.mean()) if len(score) else 0.0,
-               "peak_mb": peak / 1e6 if sys.platform == "darwin" else peak * 1024 / 1e6})
+    result["reference_ms"] = 1000 * _total_s(reference) / reference["cameras"]
+    result["peak_mb"] = peak / 1e6 if sys.platform == "darwin" else peak * 1024 / 1e6
+    queue.put(result)
+
+
+def _total_s(r: dict[str, float]) -> float:
+    return r["associate_s"] + r["fuse_s"] + r["join_s"] + r["score_s"]
 
 
 def main() -> None:
@@ -141,20 +160,23 @@ def main() -> None:
     parser.add_argument("--tile", type=float, default=500.0, help="tile side, metres")
     args = parser.parse_args()
     print("| cameras | detections | objects (≥2 views) | joined | trees seen | associate s "
-          "| fuse s | join s | score s | total s | ms per camera | peak MB |")
-    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+          "| fuse s | join s | score s | total s | ms per camera | 1,000 just before, ms "
+          "per camera | ratio | peak MB |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|---|---|")
     for n in args.cameras:
         queue: mp.Queue = mp.Queue()
         proc = mp.Process(target=run, args=(n, args.tile, queue))  # fresh process: own RSS
         proc.start()
         r = queue.get()
         proc.join()
-        total = r["associate_s"] + r["fuse_s"] + r["join_s"] + r["score_s"]
+        total = _total_s(r)
+        per_camera = 1000 * total / r["cameras"]
         print(f"| {r['cameras']:,} | {r['detections']:,} | {r['objects']:,} "
               f"({r['objects_2views']:,}) | {r['joined']:,} | {r['trees_seen']:,} "
               f"| {r['associate_s']:.1f} | {r['fuse_s']:.1f} | {r['join_s']:.1f} "
-              f"| {r['score_s']:.1f} | {total:.1f} "
-              f"| {1000 * total / r['cameras']:.2f} | {r['peak_mb']:.0f} |", flush=True)
+              f"| {r['score_s']:.1f} | {total:.1f} | {per_camera:.2f} "
+              f"| {r['reference_ms']:.2f} | {per_camera / r['reference_ms']:.2f} "
+              f"| {r['peak_mb']:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

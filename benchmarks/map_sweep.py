@@ -12,7 +12,8 @@ variant and scores each map against the split's truth (evaluation.map, the
 A variant is a JSON object of MapOptions fields, and two knobs the command line does not
 have: "refine": an object of RefineOptions fields (the adjustment's weights, e.g.
 {"bearing_range_m": 1e9}) and "score_share": the share of the median object score that
-`--min-score auto` cuts at (evidence.MIN_SCORE_SHARE).
+`--min-score auto` cuts at (evidence.MIN_SCORE_SHARE). As with ``geograph map``, the GPS
+sigma is read from the drives unless a variant gives "gps_sigma_m" (a number).
 """
 
 from __future__ import annotations
@@ -83,6 +84,7 @@ def map_result(loaded, inputs, images, chunks, fields: dict,  # noqa: ANN001, AN
         knobs.enter_context(mock.patch.object(
             map_run_module, "class_score_cuts",
             partial(class_score_cuts, share=fields.pop("score_share"))))
+    fields.setdefault("gps_sigma_m", None)  # `geograph map --gps-sigma auto`
     options, _ = with_gps_sigma(images, MapOptions(**fields).for_model(cfg))
     images = track_smoothed(images, options)
     if scorer_for is None:

@@ -22,6 +22,10 @@ per axis (fixes that are not a drive miss by far more); and no camera moves more
 than max_shift_sigmas GPS sigmas. Cameras without such a window keep their fix; cameras
 that share one fix (a rig on one GPS) are smoothed as one.
 
+The GPS sigma itself can be read from the drives (estimate_gps_sigma): how far the fixes
+miss straight lines through 5 consecutive cameras, which is what `geograph map
+--gps-sigma auto` gives every step that needs it.
+
 Positions are (east, north) metres in the map frame.
 """
 

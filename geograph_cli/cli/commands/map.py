@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import typer
@@ -56,30 +57,27 @@ def _validate_association(window_radius: float, tile_size: float, tile_margin: f
         raise UsageError(f"--tile-margin must not be negative (got {tile_margin})")
 
 
-def _min_score(text: str) -> float | None:
-    """--min-score as MapOptions.min_score: 'auto' is None, else a number in [0, 1]."""
+def _auto_or_number(option: str, text: str, what: str,
+                    check: Callable[[str, float], None]) -> float | None:
+    """An option that takes 'auto' (None) or a number, the number checked by check."""
     if text.strip().lower() == "auto":
         return None
     try:
         value = float(text)
     except ValueError:
-        raise UsageError(f"--min-score must be 'auto' or a number between 0 and 1 "
-                         f"(got {text!r})") from None
-    fraction("--min-score", value)
+        raise UsageError(f"{option} must be 'auto' or {what} (got {text!r})") from None
+    check(option, value)
     return value
+
+
+def _min_score(text: str) -> float | None:
+    """--min-score as MapOptions.min_score: 'auto' is None, else a number in [0, 1]."""
+    return _auto_or_number("--min-score", text, "a number between 0 and 1", fraction)
 
 
 def _gps_sigma(text: str) -> float | None:
     """--gps-sigma as MapOptions.gps_sigma_m: 'auto' is None, else a positive number."""
-    if text.strip().lower() == "auto":
-        return None
-    try:
-        value = float(text)
-    except ValueError:
-        raise UsageError(f"--gps-sigma must be 'auto' or a positive number of metres "
-                         f"(got {text!r})") from None
-    positive("--gps-sigma", value)
-    return value
+    return _auto_or_number("--gps-sigma", text, "a positive number of metres", positive)
 
 
 def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
