@@ -295,3 +295,20 @@ def test_track_smoothing_moves_the_cameras_and_keeps_the_fixes(cli, city, tmp_pa
     raw = gpd.read_file(tmp_path / "raw.gpkg", layer="cameras")
     assert raw.geometry.y.tolist() == pytest.approx(lat, abs=1e-9)
     assert '"smooth_track": false' in " ".join(read_meta(tmp_path / "raw.gpkg").values())
+
+
+def test_a_model_of_other_classes_than_the_data_is_warned_of(cli, city, tmp_path) -> None:
+    # A sign model on a city annotated with trees maps nothing the data holds: said once,
+    # naming both, and the map is still written (the user may want it all the same).
+    signs = tmp_path / "signs.pt"
+    save_tiny_checkpoint(signs, tiny_model(), ["sign"])
+    res = cli("map", city, "--model", signs, "--out", tmp_path / "s.gpkg", "--limit", "2",
+              *LOW)
+    assert res.code == 0, res.stderr
+    lines = [line for line in res.stderr.splitlines() if "annotations are of class" in line]
+    assert len(lines) == 1 and "tree" in lines[0] and "sign" in lines[0]
+    assert "geograph train --data" in lines[0]
+    assert (tmp_path / "s.gpkg").is_file()
+    res = cli("map", city, "--model", _model(city), "--out", tmp_path / "t.gpkg", "--limit",
+              "2", *LOW)
+    assert res.code == 0 and "annotations are of class" not in res.stderr

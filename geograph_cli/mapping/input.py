@@ -26,6 +26,7 @@ class MapInput:
     scene_names: list[str]
     skipped: list[SkippedItem] = field(default_factory=list)
     notes: list[str] = field(default_factory=list)
+    annotation_classes: frozenset[str] = frozenset()  # a prepared DATA's annotated classes
 
 
 def skip_reason(message: str) -> str:
@@ -53,8 +54,11 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
     skipped: list[SkippedItem] = []
     notes: list[str] = []
     dataset_scenes: list[SceneRecord] | None = None
+    annotated: frozenset[str] = frozenset()
     if (src / INDEX_NAME).is_file():
         data = PreparedDataset.open(src)
+        annotated = frozenset(a.class_name for boxes in data.annotations.values()
+                              for a in boxes)
         cams = list(data.cameras.values())
         paths = {c.image_id: data.image_path(c.image_id) for c in cams}
         if radius_m is None and views is None and data.scenes:
@@ -97,7 +101,18 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
         if members:
             scenes.append(members)
             names.append(s.scene_id)
-    return MapInput(usable, [paths[c.image_id] for c in usable], scenes, names, skipped, notes)
+    return MapInput(usable, [paths[c.image_id] for c in usable], scenes, names, skipped, notes,
+                    annotated)
+
+
+def class_mismatch(inputs: MapInput, model_classes: list[str], src: Path) -> str | None:
+    """A warning when a prepared DATA's annotations name none of the model's classes (a
+    tree model on a city of signs maps nothing the data holds), else None."""
+    if not inputs.annotation_classes or inputs.annotation_classes & set(model_classes):
+        return None
+    return (f"{src}: its annotations are of class {', '.join(sorted(inputs.annotation_classes))}"
+            f" but the model finds {', '.join(model_classes)}: the map will hold none of "
+            f"them (train a model on it: geograph train --data {src})")
 
 
 def require_images(inputs: MapInput, src: Path) -> None:

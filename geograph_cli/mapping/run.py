@@ -463,7 +463,12 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
     """Load the model on dev (checked before any work: RunError) and read the input's
     poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
     usable image a DataError. threads: CPU threads for the model (None: every core)."""
-    from geograph_cli.mapping.input import read_map_input, require_images, skip_reason
+    from geograph_cli.mapping.input import (
+        class_mismatch,
+        read_map_input,
+        require_images,
+        skip_reason,
+    )
     from geograph_cli.model.backends import resolve_backend
     from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
@@ -495,6 +500,9 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
         stats.skipped[skip_reason(item.reason)] += 1
         progress.issue(f"{item.path}: {item.reason}")
     require_images(inputs, src)
+    mismatch = class_mismatch(inputs, loaded.classes, src)
+    if mismatch is not None:
+        progress.issue(mismatch)
     images = MapImages.from_records(inputs.records, inputs.paths, cfg.detector.image_size)
     options, sigma_note = with_gps_sigma(images, options)
     if sigma_note is not None:
