@@ -85,9 +85,10 @@ def sparse_cannot_link(n: int, edge_i: np.ndarray, edge_j: np.ndarray, edge_p: n
     # neighbour maps built just before and dropped just after: the Python objects alive at
     # once are one component's, which keeps the cost per pair flat as a tile grows (one
     # heap over a whole tile's pairs cost twice as much per pair at 4 M pairs as at 90 k).
-    by_component = np.argsort(component[lo_u], kind="stable")
-    bounds = np.flatnonzero(np.diff(component[lo_u][by_component])) + 1
-    for part in np.split(by_component, bounds) if len(by_component) else []:
+    pair_component = component[lo_u]
+    by_component = np.argsort(pair_component, kind="stable")
+    bounds = np.flatnonzero(np.diff(pair_component[by_component])) + 1
+    for part in np.split(by_component, bounds):
         _merge_component(lo_u[part], hi_u[part], sums[part], counts[part], parent, image,
                          threshold)
     # Resolve chains of merged roots.

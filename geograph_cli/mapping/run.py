@@ -60,7 +60,7 @@ from geograph_cli.mapping.tiled_refine import (
     refine_tiles,
 )
 from geograph_cli.mapping.tiles import Tile
-from geograph_cli.mapping.track import estimate_gps_sigma, smoothed_images
+from geograph_cli.mapping.track import images_gps_sigma, smoothed_images
 
 Issue = Callable[[str], None]
 
@@ -121,9 +121,7 @@ def run_map(images: MapImages, scenes: Sequence[Sequence[int]], classes: list[st
     issue = issue or (lambda message: None)
     progress = progress or MapProgress()
     options = options.for_model()  # edge_thr / cluster left None: GeoGraphConfig's defaults
-    if options.gps_sigma_m is None:
-        raise ValueError("options.gps_sigma_m is None: set it with with_gps_sigma on the "
-                         "fixes as read, before the track smoothing")
+    require_gps_sigma(options)
     frame = map_frame(images)
     table, ok = run_detection_stage(detect, store, len(images), feature_dim, stats, issue)
     stats.mapped_images = int(ok.sum())
@@ -524,10 +522,7 @@ def with_gps_sigma(images: MapImages, options: MapOptions) -> tuple[MapOptions, 
     DEFAULT_GPS_SIGMA_M; and a line saying which, for the user (None where given)."""
     if options.gps_sigma_m is not None:
         return options, None
-    frame = LocalFrame.around(images.lat, images.lon)
-    east, north = frame.to_local(images.lat, images.lon)
-    pos = np.stack([np.atleast_1d(east), np.atleast_1d(north)], axis=1).reshape(-1, 2)
-    estimate = estimate_gps_sigma(pos, images.ids)
+    estimate = images_gps_sigma(images)
     if estimate is None:
         return (replace(options, gps_sigma_m=DEFAULT_GPS_SIGMA_M),
                 f"GPS error taken as {DEFAULT_GPS_SIGMA_M:g} m per axis (too few cameras "
@@ -538,15 +533,21 @@ def with_gps_sigma(images: MapImages, options: MapOptions) -> tuple[MapOptions, 
             "stretches of 5 cameras; --gps-sigma to give it)")
 
 
+def require_gps_sigma(options: MapOptions) -> float:
+    """options.gps_sigma_m, which the stages need set (ValueError while it is None)."""
+    if options.gps_sigma_m is None:
+        raise ValueError("options.gps_sigma_m is None: set it with with_gps_sigma on the "
+                         "fixes as read, before the track smoothing")
+    return options.gps_sigma_m
+
+
 def track_smoothed(images: MapImages, options: MapOptions, stats: MapStats | None = None
                    ) -> MapImages:
     """The images the map works from: with options.smooth_track their GPS fixes smoothed
     along their drives (mapping.track); stats gets how many moved and how far."""
     if not options.smooth_track:
         return images
-    if options.gps_sigma_m is None:
-        raise ValueError("options.gps_sigma_m is None: set it with with_gps_sigma first")
-    images, track = smoothed_images(images, options.gps_sigma_m)
+    images, track = smoothed_images(images, require_gps_sigma(options))
     if stats is not None and track.smoothed.any():
         stats.smoothed = int(track.smoothed.sum())
         stats.smooth_shift_m = float(np.hypot(*track.shift_m[track.smoothed].T).mean())

@@ -360,14 +360,24 @@ def estimate_gps_sigma(pos_m: np.ndarray, names: Sequence[str]) -> GpsSigmaEstim
     return GpsSigmaEstimate(max(sigma, MIN_ESTIMATE_SIGMA_M), int(full.sum()))
 
 
+def _local_positions(images: MapImages) -> tuple[LocalFrame, np.ndarray]:
+    """A local frame around the images and their positions in it, (M, 2) metres."""
+    frame = LocalFrame.around(images.lat, images.lon)
+    east, north = frame.to_local(images.lat, images.lon)
+    return frame, np.stack([np.atleast_1d(east), np.atleast_1d(north)], axis=1).reshape(-1, 2)
+
+
+def images_gps_sigma(images: MapImages) -> GpsSigmaEstimate | None:
+    """estimate_gps_sigma of the images' positions as they are (read before smoothing)."""
+    return estimate_gps_sigma(_local_positions(images)[1], images.ids)
+
+
 def smoothed_images(images: MapImages, sigma_gps_m: float,
                     options: TrackOptions | None = None) -> tuple[MapImages, TrackSmoothing]:
     """The images with their positions smoothed along their tracks (smooth_tracks in a
     local frame around them), the fixes as read kept in gps_lat / gps_lon; and the
     smoothing (shifts in metres)."""
-    frame = LocalFrame.around(images.lat, images.lon)
-    east, north = frame.to_local(images.lat, images.lon)
-    pos = np.stack([np.atleast_1d(east), np.atleast_1d(north)], axis=1).reshape(-1, 2)
+    frame, pos = _local_positions(images)
     track = smooth_tracks(pos, images.ids, sigma_gps_m, options)
     if not track.smoothed.any():
         return images, track
