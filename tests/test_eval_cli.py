@@ -66,7 +66,7 @@ def _shifted_map(tiny: dict[str, Path], path: Path, shift_m: float, drop: int = 
     keep = np.flatnonzero(~truth.difficult)[drop:]
     layer = objects_layer(np.asarray(lat)[keep], np.asarray(lon)[keep],
                           np.linspace(1, 0.5, len(keep)), np.full(len(keep), 2),
-                          np.ones(len(keep)))
+                          np.ones(len(keep)), "tree")
     if crs is None:
         write_layers(path, {"objects": layer})
     else:
@@ -174,8 +174,47 @@ def _with_extras(tiny: dict[str, Path], path: Path, extra_east_m: list[float]
     lon = np.concatenate([truth.lon[keep], x_lon])
     k = len(lat)
     write_layers(path, {"objects": objects_layer(lat, lon, np.linspace(1, 0.5, k),
-                                                 np.full(k, 2), np.ones(k))})
+                                                 np.full(k, 2), np.ones(k), "tree")})
     return x_lat, x_lon
+
+
+def test_map_classes_are_matched_within_each_class(cli, tiny, tmp_path) -> None:
+    truth = truth_objects(PreparedDataset.open(tiny["data"]), "test")
+    keep = np.flatnonzero(~truth.difficult)
+    n = len(keep)
+    # Every true tree mapped exactly, the first two as poles.
+    names = ["pole", "pole"] + ["tree"] * (n - 2)
+    write_layers(tmp_path / "m.gpkg", {"objects": objects_layer(
+        truth.lat[keep], truth.lon[keep], np.linspace(1, 0.5, n), np.full(n, 2), np.ones(n),
+        names)})
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+              "--json", tmp_path / "m.json")
+    assert res.code == 0, res.stderr
+    assert "per class" in res.stdout and "pole" in res.stdout
+    got = json.loads((tmp_path / "m.json").read_text())["haversine"]
+    assert got["by_class"] is True
+    by = {t["max_dist_m"]: t for t in got["thresholds"]}
+    assert (by[4.0]["tp"], by[4.0]["fp"], by[4.0]["fn"]) == (n - 2, 2, 2)
+    assert got["classes"]["pole"]["n_pred"] == 2 and got["classes"]["pole"]["n_true"] == 0
+    assert got["classes"]["tree"]["thresholds"][1]["tp"] == n - 2
+    res = cli("eval", "--haversine", tmp_path / "m.gpkg", "--truth", tiny["data"],
+              "--any-class", "--json", tmp_path / "any.json")
+    assert res.code == 0, res.stderr
+    assert "(any class)" in res.stdout and "per class" not in res.stdout
+    got = json.loads((tmp_path / "any.json").read_text())["haversine"]
+    assert got["by_class"] is False and "classes" not in got
+    assert got["thresholds"][1]["tp"] == n
+
+
+def test_map_of_other_classes_exits_1_naming_both(cli, tiny, tmp_path) -> None:
+    truth = truth_objects(PreparedDataset.open(tiny["data"]), "test")
+    write_layers(tmp_path / "signs.gpkg", {"objects": objects_layer(
+        truth.lat[:1], truth.lon[:1], np.ones(1), np.full(1, 2), np.ones(1), "sign")})
+    res = cli("eval", "--haversine", tmp_path / "signs.gpkg", "--truth", tiny["data"])
+    assert res.code == 1
+    line = _one_line(res.stderr)
+    assert "signs.gpkg" in line and "(sign)" in line and "(tree)" in line
+    assert "--any-class" in line
 
 
 def test_ignore_positions_count_neither_way(cli, tiny, tmp_path) -> None:
@@ -261,6 +300,7 @@ def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
         (["--haversine", "MAP", "--truth", "DATA", "--edge-thr", "0.6"], "--edge-thr"),
         (["--haversine", "MAP", "--truth", "DATA", "--max-dist", "-1"], "--max-dist"),
         (["--haversine", "MAP", "--truth", "DATA", "--baselines"], "--baselines"),
+        (["--model", "RUN", "--data", "DATA", "--any-class"], "--any-class"),
         (["--model", "nowhere/", "--data", "DATA"], "nowhere"),
     ],
 )

@@ -19,6 +19,7 @@ from geograph_cli.evaluation.map import (
     evaluate_map,
     read_map_objects,
     truth_objects,
+    with_ignored,
 )
 from geograph_cli.evaluation.scene import SceneEvaluator, split_scenes
 from geograph_cli.export import objects_layer, write_layers
@@ -130,6 +131,56 @@ def test_empty_prediction_scores_zero_recall() -> None:
     assert ev.metrics.error.n == 0 and np.isnan(ev.metrics.error.mean_m)
 
 
+def _classed(truth: TruthObjects, names: list[str]) -> TruthObjects:
+    return TruthObjects(truth.lat, truth.lon, truth.difficult, truth.instance_id, names)
+
+
+def test_a_map_with_classes_is_matched_within_each_class() -> None:
+    truth = _classed(_truth([(0, 0), (30, 0), (60, 0)]), ["tree", "tree", "pole"])
+    # A pole 1 m from tree 0, a tree 1 m from tree 1, a pole 1 m from the pole.
+    pred = _pred([(1, 0), (31, 0), (61, 0)], [0.9, 0.8, 0.7])
+    pred = PredictedObjects(pred.lat, pred.lon, pred.score, pred.path, ["pole", "tree", "pole"])
+    ev = evaluate_map(pred, truth)
+    assert ev.by_class
+    t = ev.metrics.at(4.0)
+    assert (t.n_tp, t.n_fp, t.n_fn) == (2, 1, 1)
+    assert set(ev.per_class) == {"pole", "tree"}
+    pole, tree = ev.per_class["pole"], ev.per_class["tree"]
+    assert (pole.n_pred, pole.n_true, pole.at(4.0).n_tp, pole.at(4.0).n_fp) == (2, 1, 1, 1)
+    assert (tree.n_pred, tree.n_true, tree.at(4.0).n_tp, tree.at(4.0).n_fn) == (1, 2, 1, 1)
+    # Regardless of class every prediction takes the object 1 m away.
+    blind = evaluate_map(pred, truth, any_class=True)
+    assert not blind.by_class and not blind.per_class
+    assert blind.metrics.at(4.0).n_tp == 3
+
+
+def test_an_ignored_place_takes_a_prediction_of_any_class() -> None:
+    truth = with_ignored(_classed(_truth([(0, 0)]), ["tree"]), *_latlon_arrays([(20, 0)]))
+    pred = _pred([(0.5, 0), (20.5, 0)], [0.9, 0.8])
+    pred = PredictedObjects(pred.lat, pred.lon, pred.score, pred.path, ["tree", "pole"])
+    ev = evaluate_map(pred, truth)
+    t = ev.metrics.at(4.0)
+    assert (t.n_tp, t.n_fp, t.n_fn) == (1, 0, 0)
+    assert ev.metrics.n_true == 1 and ev.metrics.n_difficult == 0
+    # The map's pole class the truth lacks: its figures say it matched nothing.
+    assert ev.per_class["pole"].n_true == 0 and ev.per_class["pole"].at(4.0).n_fp == 0
+
+
+def test_map_classes_sharing_none_of_the_truths_is_a_data_error() -> None:
+    truth = _truth([(0, 0)])
+    pred = _pred([(0.5, 0)], [0.9])
+    pred = PredictedObjects(pred.lat, pred.lon, pred.score, pred.path, ["trees"])
+    with pytest.raises(DataError, match=r"map's classes \(trees\) share none of the "
+                                        r"truth's \(tree\).*--any-class"):
+        evaluate_map(pred, truth)
+    assert evaluate_map(pred, truth, any_class=True).metrics.at(4.0).n_tp == 1
+
+
+def _latlon_arrays(points: list[tuple[float, float]]) -> tuple[np.ndarray, np.ndarray]:
+    lat, lon = zip(*[_latlon(*p) for p in points], strict=True)
+    return np.array(lat), np.array(lon)
+
+
 # --- reading map files ----------------------------------------------------------------------
 
 
@@ -150,6 +201,7 @@ def test_reads_gpkg_and_geojson_and_reprojects(tmp_path) -> None:
         assert np.allclose(got.lat, layer.geometry.y, atol=1e-9), name
         assert np.allclose(got.lon, layer.geometry.x, atol=1e-9), name
         assert np.allclose(got.score, layer["score"]), name
+        assert got.class_name == ["object"] * 3, name
 
 
 @pytest.mark.filterwarnings("ignore:'crs' was not provided")

@@ -210,6 +210,43 @@ def test_duplicates_count_true_objects_claimed_by_two_or_more_predictions() -> N
     assert m.to_dict()["duplicates"] == 1
 
 
+def test_with_classes_a_prediction_takes_only_its_own_class() -> None:
+    from geograph_cli.metrics.geo import count_duplicates
+
+    # A tree (class 0) at the origin, a pole (class 1) 1 m north, an unlabelled place
+    # (class -1, difficult) 50 m east.
+    tlat, tlon = geo([(0, 0), (0, 1), (50, 0)])
+    difficult = np.array([False, False, True])
+    true_class = np.array([0, 1, -1])
+    # A pole 0.2 m from the tree, a tree on the unlabelled place, a second pole by the first.
+    plat, plon = geo([(0, 0.2), (50, 0.5), (0, 1.5)])
+    scores = np.array([0.9, 0.8, 0.7])
+    blind = match_greedy(plat, plon, scores, tlat, tlon, difficult, 4.0)
+    assert blind.pred_true.tolist() == [0, 2, 1]  # the nearest, whatever its class
+    by_class = match_greedy(plat, plon, scores, tlat, tlon, difficult, 4.0,
+                            np.array([1, 0, 1]), true_class)
+    assert by_class.pred_true.tolist() == [1, 2, -1]
+    assert by_class.pred_status.tolist() == [TP, IGNORED, FP]
+    assert by_class.true_pred.tolist() == [-1, 0, 1]  # the tree is missed
+    # Both poles lie within 4 m of the pole: one duplicate; class-blind, the nearer
+    # true object of the first is the tree, so none.
+    assert count_duplicates(plat, plon, tlat, tlon, difficult, 4.0,
+                            np.array([1, 0, 1]), true_class) == 1
+    assert count_duplicates(plat, plon, tlat, tlon, difficult, 4.0) == 0
+    m = map_metrics(plat, plon, scores, tlat, tlon, difficult, (4.0,), 4.0,
+                    np.array([1, 0, 1]), true_class)
+    assert (m.at(4.0).n_tp, m.at(4.0).n_fp, m.at(4.0).n_fn) == (1, 1, 1)
+
+
+def test_class_codes_come_in_pairs_of_the_right_length() -> None:
+    plat, plon = geo([(0, 0)])
+    with pytest.raises(ValueError, match="both pred_class and true_class"):
+        match_greedy(plat, plon, [1.0], plat, plon, pred_class=np.array([0]))
+    with pytest.raises(ValueError, match="class codes for 2 predictions"):
+        match_greedy(plat, plon, [1.0], plat, plon, pred_class=np.array([0, 0]),
+                     true_class=np.array([0]))
+
+
 def test_near_any_is_within_the_radius_of_some_point() -> None:
     frame = LocalFrame.around(np.array([34.15]), np.array([-118.15]))
     lat, lon = frame.to_geo(np.array([0.0, 10.0, 100.0]), np.array([0.0, 0.0, 0.0]))

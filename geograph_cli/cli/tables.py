@@ -14,6 +14,7 @@ from geograph_cli.cli.console import stdout
 if TYPE_CHECKING:  # torch / geopandas load when a command runs, not for --help
     from geograph_cli.evaluation.map import MapEvaluation
     from geograph_cli.mapping.options import MapStats
+    from geograph_cli.metrics.geo import MapMetrics
 
 
 METHOD_TITLES = {"geometry": "geometry only", "appearance": "appearance only",
@@ -114,6 +115,20 @@ def comparison_table(summaries: dict[str, dict[str, float] | str],
                      "(geometry only: the detections clustered by bearings and flat-ground "
                      "ranges); the maps over the whole city (geometry only: geograph map "
                      "--edges geometry, edge scores from geometry alone, the GNN unused)")
+    return table
+
+
+def map_class_table(per_class: dict[str, MapMetrics], max_dist_m: float) -> Table:
+    """A map's figures per class: objects, true objects, F1 per threshold, mean error."""
+    first = next(iter(per_class.values()))
+    table = Table(title="per class (objects matched within their class)")
+    for name in ("class", "predicted", "true", *(f"F1 {t.max_dist_m:g} m"
+                                                 for t in first.thresholds),
+                 f"mean error (within {max_dist_m:g} m)"):
+        table.add_column(name, justify="left" if name == "class" else "right")
+    for name, m in per_class.items():
+        table.add_row(name, str(m.n_pred), str(m.n_true - m.n_difficult),
+                      *(_fmt(t.f1) for t in m.thresholds), f"{_fmt(m.error.mean_m, 2)} m")
     return table
 
 

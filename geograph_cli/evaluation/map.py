@@ -4,15 +4,18 @@
 from a prepared dataset; ``read_map_objects`` the Point objects of a map file (EPSG:4326
 degrees; a layer without a CRS is refused); ``evaluate_map`` matches them greedily in
 score order at each threshold (metres) and gives precision, recall, F1 and the geo error
-(haversine metres) of the matches within max_dist_m. ``read_ignore_positions`` reads
-places where unlabelled objects stand (``eval --ignore``): predictions there count as
+(haversine metres) of the matches within max_dist_m. A map with a ``class`` column is
+matched within each class (a pole on a tree's place is a false positive), with figures per
+class as well when there are several; ``any_class`` matches regardless of class, as the
+single-class Pasadena protocol does. ``read_ignore_positions`` reads places where
+unlabelled objects stand (``eval --ignore``): predictions of any class there count as
 neither true nor false, like those on difficult objects.
 """
 
 from __future__ import annotations
 
 import csv
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
 
@@ -32,6 +35,9 @@ from geograph_cli.metrics.geo import (
 if TYPE_CHECKING:  # geopandas loads when a map is read
     from geograph_cli.data.index import PreparedDataset
 
+CLASS_COLUMN = "class"  # the objects layer's class names (export.vector.objects_layer)
+UNLABELLED = "unlabelled"  # the class of an ignored place (with_ignored): any class takes it
+
 
 @dataclass(frozen=True)
 class TruthObjects:
@@ -50,12 +56,14 @@ class TruthObjects:
 
 @dataclass(frozen=True)
 class PredictedObjects:
-    """P map objects: lat, lon, score (P,), read from a map file's objects layer."""
+    """P map objects: lat, lon, score (P,), read from a map file's objects layer;
+    class_name: P names (None: the layer names no class)."""
 
     lat: np.ndarray
     lon: np.ndarray
     score: np.ndarray
     path: Path
+    class_name: list[str] | None = None
 
     def __len__(self) -> int:
         return len(self.lat)
@@ -175,8 +183,10 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
         raise DataError(f"column {score_column!r} is not numeric", path=path) from None
     if not np.all(np.isfinite(score)):
         raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
+    names = ([str(c) for c in frame[CLASS_COLUMN]] if CLASS_COLUMN in frame.columns
+             else None)
     return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
-                            np.asarray(frame.geometry.x, dtype=float), score, path)
+                            np.asarray(frame.geometry.x, dtype=float), score, path, names)
 
 
 @dataclass(frozen=True)
@@ -191,6 +201,8 @@ class MapEvaluation:
     pred: PredictedObjects
     truth: TruthObjects
     ignored_positions: int = 0  # unlabelled places near the map taken as ignore objects
+    by_class: bool = False  # whether objects matched within their class
+    per_class: dict[str, MapMetrics] = field(default_factory=dict)  # with several classes
 
 
 def read_ignore_positions(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -233,43 +245,95 @@ def with_ignored(truth: TruthObjects, lat: np.ndarray, lon: np.ndarray) -> Truth
     return TruthObjects(np.concatenate([truth.lat, lat]), np.concatenate([truth.lon, lon]),
                         np.concatenate([truth.difficult, np.ones(n, dtype=bool)]),
                         np.concatenate([truth.instance_id, np.full(n, -1, np.int64)]),
-                        [*truth.class_name, *(["unlabelled"] * n)])
+                        [*truth.class_name, *([UNLABELLED] * n)])
+
+
+def class_codes(pred: PredictedObjects, truth: TruthObjects
+                ) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Integer class codes of predictions (P,) and true objects (T,) and the names they
+    index: the truth's classes first, then the map's others (which match nothing); an
+    ignored place (instance id -1) is -1, taken by any class. DataError when the map's
+    classes share none of the truth's (most likely names that differ, e.g. 'trees' for
+    'tree')."""
+    assert pred.class_name is not None
+    true_names = sorted({c for c, i in zip(truth.class_name, truth.instance_id, strict=True)
+                         if i >= 0})
+    map_names = sorted(set(pred.class_name))
+    if map_names and true_names and not set(map_names) & set(true_names):
+        raise DataError(f"the map's classes ({', '.join(map_names)}) share none of the "
+                        f"truth's ({', '.join(true_names)}); give --any-class to match "
+                        "objects regardless of class", path=pred.path)
+    names = true_names + [c for c in map_names if c not in true_names]
+    code = {c: k for k, c in enumerate(names)}
+    pred_code = np.array([code[c] for c in pred.class_name], dtype=np.int64)
+    true_code = np.array([code[c] if i >= 0 else -1
+                          for c, i in zip(truth.class_name, truth.instance_id, strict=True)],
+                         dtype=np.int64)
+    return pred_code, true_code, names
+
+
+def _scored(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarray,
+            truth: TruthObjects, keep_true: np.ndarray, thresholds: tuple[float, ...],
+            max_dist_m: float, codes: tuple[np.ndarray, np.ndarray] | None) -> MapMetrics:
+    """map_metrics of predictions against the true objects where keep_true (T,) bool; the
+    ignored places (instance id -1) they hold are left out of the true counts."""
+    pred_class, true_class = (None, None) if codes is None else (codes[0], codes[1][keep_true])
+    metrics = map_metrics(pred_lat, pred_lon, pred_score, truth.lat[keep_true],
+                          truth.lon[keep_true], truth.difficult[keep_true], thresholds,
+                          max_dist_m, pred_class, true_class)
+    ignored = int(np.sum(truth.instance_id[keep_true] < 0))
+    return replace(metrics, n_true=metrics.n_true - ignored,
+                   n_difficult=metrics.n_difficult - ignored)
 
 
 def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
-                 thresholds: tuple[float, ...] = (2.0, 4.0, 8.0), max_dist_m: float = 4.0
-                 ) -> MapEvaluation:
+                 thresholds: tuple[float, ...] = (2.0, 4.0, 8.0), max_dist_m: float = 4.0,
+                 any_class: bool = False) -> MapEvaluation:
     """Greedy score-order matching at each threshold (metrics.geo, the Pasadena trees
-    protocol) and the geo error of the matches within max_dist_m (metres)."""
-    metrics = map_metrics(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
-                          thresholds, max_dist_m)
+    protocol) and the geo error of the matches within max_dist_m (metres); within each
+    class when the map names classes and any_class is False, with per-class metrics where
+    map and truth hold two or more classes. Ignored places (instance id -1, with_ignored)
+    count in no true total."""
+    coded = None if any_class or pred.class_name is None else class_codes(pred, truth)
+    codes = None if coded is None else (coded[0], coded[1])
+    pred_class, true_class = (None, None) if codes is None else codes
+    everything = np.ones(len(truth), dtype=bool)
+    metrics = _scored(pred.lat, pred.lon, pred.score, truth, everything, thresholds,
+                      max_dist_m, codes)
     curves = {float(t): precision_recall_curve(
         match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon, truth.difficult,
-                     float(t)), pred.score) for t in thresholds}
+                     float(t), pred_class, true_class), pred.score) for t in thresholds}
     matching = match_greedy(pred.lat, pred.lon, pred.score, truth.lat, truth.lon,
-                            truth.difficult, max_dist_m)
-    return MapEvaluation(metrics, matching, curves, pred, truth)
+                            truth.difficult, max_dist_m, pred_class, true_class)
+    per_class: dict[str, MapMetrics] = {}
+    if coded is not None and len(coded[2]) > 1:
+        pred_code, true_code, names = coded
+        for k, name in enumerate(names):
+            p = pred_code == k
+            t = (true_code == k) | (true_code < 0)
+            per_class[name] = _scored(pred.lat[p], pred.lon[p], pred.score[p], truth, t,
+                                      thresholds, max_dist_m, (pred_code[p], true_code))
+    return MapEvaluation(metrics, matching, curves, pred, truth, by_class=coded is not None,
+                         per_class=per_class)
 
 
 def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: float,
-                      ignore: Path | None = None) -> MapEvaluation:
+                      ignore: Path | None = None, any_class: bool = False) -> MapEvaluation:
     """``geograph eval --haversine``: a map file's objects against a prepared dataset's true
-    objects of split, at 2, 4 and 8 m and max_dist_m (metres); ignore: a CSV of unlabelled
-    positions (read_ignore_positions) whose predictions count neither way. The counts in
-    the metrics are the dataset's own objects'; ignored_positions says how many ignore
-    positions lay within the widest threshold of a prediction (the others cannot matter)."""
+    objects of split, at 2, 4 and 8 m and max_dist_m (metres), within each class unless
+    any_class (evaluate_map); ignore: a CSV of unlabelled positions (read_ignore_positions)
+    whose predictions count neither way. The counts in the metrics are the dataset's own
+    objects'; ignored_positions says how many ignore positions lay within the widest
+    threshold of a prediction (the others cannot matter)."""
     from geograph_cli.data.index import PreparedDataset
 
     predicted = read_map_objects(pred)
     truth_set = truth_objects(PreparedDataset.open(truth), split)
     thresholds = tuple(sorted({2.0, 4.0, 8.0, float(max_dist_m)}))
     if ignore is None:
-        return evaluate_map(predicted, truth_set, thresholds, max_dist_m)
+        return evaluate_map(predicted, truth_set, thresholds, max_dist_m, any_class)
     lat, lon = read_ignore_positions(ignore)
     near = near_any(lat, lon, predicted.lat, predicted.lon, max(thresholds))
     ev = evaluate_map(predicted, with_ignored(truth_set, lat[near], lon[near]), thresholds,
-                      max_dist_m)
-    k = int(near.sum())
-    metrics = replace(ev.metrics, n_true=ev.metrics.n_true - k,
-                      n_difficult=ev.metrics.n_difficult - k)
-    return replace(ev, metrics=metrics, ignored_positions=k)
+                      max_dist_m, any_class)
+    return replace(ev, ignored_positions=int(near.sum()))

@@ -18,6 +18,11 @@ Greedy protocol, exactly:
    range is ignored if a difficult object lies in range (a duplicate on an object we do not
    score, as in PASCAL VOC), and is otherwise a false positive.
 4. Recall counts only non-difficult true objects: FN = non-difficult objects left unmatched.
+
+With classes (``pred_class`` and ``true_class``, integer codes), a prediction only takes a
+true object of its own class; a true object of class code -1 (a place where some object
+stands unlabelled) is taken by any class. Without them every prediction may take any
+true object, as in the single-class Pasadena protocol.
 """
 
 from __future__ import annotations
@@ -172,14 +177,32 @@ def _ratio(num: float, den: float) -> float:
     return float(num) / den if den > 0 else 0.0
 
 
+def _class_codes(pred_class: np.ndarray | None, true_class: np.ndarray | None,
+                 n_pred: int, n_true: int) -> tuple[np.ndarray, np.ndarray] | None:
+    """The class codes as (P,), (T,) int arrays, or None when matching ignores class."""
+    if pred_class is None and true_class is None:
+        return None
+    if pred_class is None or true_class is None:
+        raise ValueError("give both pred_class and true_class, or neither")
+    pred = np.asarray(pred_class, dtype=np.int64).reshape(-1)
+    true = np.asarray(true_class, dtype=np.int64).reshape(-1)
+    if len(pred) != n_pred or len(true) != n_true:
+        raise ValueError(f"class codes for {len(pred)} predictions and {len(true)} true "
+                         f"objects, not {n_pred} and {n_true}")
+    return pred, true
+
+
 def match_greedy(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarray,
                  true_lat: np.ndarray, true_lon: np.ndarray,
                  true_difficult: np.ndarray | None = None,
-                 max_dist_m: float = 4.0) -> Matching:
+                 max_dist_m: float = 4.0, pred_class: np.ndarray | None = None,
+                 true_class: np.ndarray | None = None) -> Matching:
     """Greedy score-order matching of predictions to true objects (module docstring).
 
     pred_* (P,), true_* (T,): degrees; pred_score (P,): higher is more confident;
-    true_difficult (T,) bool, default all False; max_dist_m: metres, inclusive.
+    true_difficult (T,) bool, default all False; max_dist_m: metres, inclusive;
+    pred_class (P,) and true_class (T,): integer class codes (-1 on a true object: any
+    class), both or neither.
     """
     pred_lat, pred_lon = _as_1d("pred_lat", pred_lat), _as_1d("pred_lon", pred_lon)
     pred_score = _as_1d("pred_score", pred_score)
@@ -191,6 +214,7 @@ def match_greedy(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndar
     if not max_dist_m > 0:
         raise ValueError(f"max_dist_m must be positive (got {max_dist_m})")
     n_pred, n_true = len(pred_lat), len(true_lat)
+    classes = _class_codes(pred_class, true_class, n_pred, n_true)
     status = np.full(n_pred, FP, dtype=int)
     pred_true = np.full(n_pred, -1, dtype=int)
     distance = np.full(n_pred, np.nan)
@@ -208,6 +232,9 @@ def match_greedy(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndar
     order = np.argsort(-pred_score, kind="stable")
     for p in order:
         cand = np.asarray(sorted(near[p]), dtype=int)
+        if classes is not None and len(cand):
+            of_class = classes[1][cand]
+            cand = cand[(of_class == classes[0][p]) | (of_class < 0)]
         if len(cand) == 0:
             continue
         d = haversine_m(pred_lat[p], pred_lon[p], true_lat[cand], true_lon[cand])
@@ -267,36 +294,51 @@ def map_metrics(pred_lat: np.ndarray, pred_lon: np.ndarray, pred_score: np.ndarr
                 true_lat: np.ndarray, true_lon: np.ndarray,
                 true_difficult: np.ndarray | None = None,
                 thresholds: Sequence[float] = (2.0, 4.0, 8.0),
-                max_dist: float = 4.0) -> MapMetrics:
+                max_dist: float = 4.0, pred_class: np.ndarray | None = None,
+                true_class: np.ndarray | None = None) -> MapMetrics:
     """P/R/F1 (and AP by score) of a predicted map at each threshold (metres), and the
-    error at ``max_dist``.
+    error at ``max_dist``; with class codes (match_greedy) objects match within a class.
 
     The error stats are over the true-positive matches made with threshold ``max_dist``.
     """
     per_threshold = tuple(
         threshold_metrics(match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon,
-                                       true_difficult, float(t)), pred_score)
+                                       true_difficult, float(t), pred_class, true_class),
+                          pred_score)
         for t in thresholds)
     at_max = match_greedy(pred_lat, pred_lon, pred_score, true_lat, true_lon, true_difficult,
-                          float(max_dist))
+                          float(max_dist), pred_class, true_class)
     return MapMetrics(per_threshold, error_stats(at_max.tp_distances_m), float(max_dist),
                       len(np.atleast_1d(pred_lat)), len(at_max.true_difficult),
                       int(np.sum(at_max.true_difficult)),
                       count_duplicates(pred_lat, pred_lon, true_lat, true_lon, true_difficult,
-                                       float(max_dist)), float(max_dist))
+                                       float(max_dist), pred_class, true_class),
+                      float(max_dist))
 
 
 def count_duplicates(pred_lat: np.ndarray, pred_lon: np.ndarray, true_lat: np.ndarray,
                      true_lon: np.ndarray, true_difficult: np.ndarray | None = None,
-                     max_dist_m: float = 4.0) -> int:
-    """True (non-difficult) objects that are the nearest true object of two or more
-    predictions within max_dist_m (haversine): the map's duplicates, in one number."""
+                     max_dist_m: float = 4.0, pred_class: np.ndarray | None = None,
+                     true_class: np.ndarray | None = None) -> int:
+    """True (non-difficult) objects that are the nearest true object (of the prediction's
+    class, with class codes as match_greedy) of two or more predictions within max_dist_m
+    (haversine): the map's duplicates, in one number."""
     pred_lat, pred_lon = _as_1d("pred_lat", pred_lat), _as_1d("pred_lon", pred_lon)
     true_lat, true_lon = _as_1d("true_lat", true_lat), _as_1d("true_lon", true_lon)
     if len(pred_lat) == 0 or len(true_lat) == 0:
         return 0
     difficult = np.zeros(len(true_lat), bool) if true_difficult is None \
         else _as_1d("true_difficult", true_difficult, bool)
+    classes = _class_codes(pred_class, true_class, len(pred_lat), len(true_lat))
+    if classes is not None:
+        # Each non-difficult true object has one class, so per-class counts add up.
+        total = 0
+        for code in np.unique(classes[0]):
+            p = classes[0] == code
+            t = (classes[1] == code) | (classes[1] < 0)
+            total += count_duplicates(pred_lat[p], pred_lon[p], true_lat[t], true_lon[t],
+                                      difficult[t], max_dist_m)
+        return total
     frame = LocalFrame.around(np.concatenate([pred_lat, true_lat]),
                               np.concatenate([pred_lon, true_lon]))
     pe, pn = frame.to_local(pred_lat, pred_lon)

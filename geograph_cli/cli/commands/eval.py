@@ -10,7 +10,13 @@ import typer
 from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.figures import HAVERSINE_PLOTS, MODEL_PLOTS, haversine_plots, model_plots
 from geograph_cli.cli.options import Cluster, DeviceOption
-from geograph_cli.cli.tables import class_table, map_table, methods_table, print_table
+from geograph_cli.cli.tables import (
+    class_table,
+    map_class_table,
+    map_table,
+    methods_table,
+    print_table,
+)
 from geograph_cli.cli.validate import existing_path, output_file, positive
 from geograph_cli.errors import UsageError
 from geograph_cli.export.jsonfile import write_json
@@ -27,6 +33,10 @@ def eval_command(
         help="With --haversine: a CSV (lat, lon) of places where objects stand without a "
              "label; predictions there count as neither true nor false. A synth city's "
              "truth/objects.csv works as it is (its rows with labelled 0)."),
+    any_class: bool = typer.Option(
+        False, "--any-class",
+        help="With --haversine: match map objects to true objects whatever their class "
+             "(default: within each class, when the map has a class column)."),
     model: Path = typer.Option(None, "--model",
                                help="Run folder or checkpoint to evaluate (without --model "
                                     "and --haversine: the newest runs/*/best.pt, as map)."),
@@ -61,6 +71,8 @@ def eval_command(
                          "(a model: --model RUN, default the newest run)")
     if ignore is not None and haversine is None:
         raise UsageError("--ignore goes with --haversine (it marks places on a map)")
+    if any_class and haversine is None:
+        raise UsageError("--any-class goes with --haversine (it is how a map is matched)")
     if haversine is None and model is None:
         from geograph_cli.model.runs import default_model
 
@@ -112,14 +124,21 @@ def eval_command(
     if haversine is not None:
         from geograph_cli.evaluation.map import evaluate_map_file
 
-        ev = evaluate_map_file(haversine, truth, split_name, max_dist, ignore)
+        ev = evaluate_map_file(haversine, truth, split_name, max_dist, ignore, any_class)
         title = f"map {haversine.name} vs split {split}"
+        if not ev.by_class:
+            title += " (any class)"
         if ignore is not None:
             title += (f" ({ev.ignored_positions} unlabelled position(s) of {ignore.name} "
                       "near it ignored)")
         print_table(map_table(ev, title))
+        if ev.per_class:
+            print_table(map_class_table(ev.per_class, max_dist))
         payload["haversine"] = {"pred": str(haversine), "truth": str(truth),
-                                **ev.metrics.to_dict()}
+                                "by_class": ev.by_class, **ev.metrics.to_dict()}
+        if ev.per_class:
+            payload["haversine"]["classes"] = {name: m.to_dict()
+                                               for name, m in ev.per_class.items()}
         if ignore is not None:
             payload["haversine"] |= {"ignore": str(ignore),
                                      "ignored_positions": ev.ignored_positions}
@@ -169,6 +188,8 @@ def register(app: typer.Typer) -> None:
     app.command(
         "eval", help=eval_command.__doc__,
         epilog="Example: geograph eval --haversine trees.gpkg --truth data/ --split test  |  "
+               "geograph eval --haversine signs.gpkg --truth data/ (several classes: matched "
+               "within each, a table per class)  |  "
                "geograph eval --data data/ --views 2 --baselines --plots figs/ (the newest "
                "run; --model runs/r1 to choose)",
     )(eval_command)
