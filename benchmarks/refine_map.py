@@ -13,8 +13,19 @@ truth/cameras.csv) and of the headings, for each noise level and range prior sig
 error of its cameras stays in all of it; the column is that error's length, averaged over
 the objects seen twice.
 
+"bound" is the Bayesian Cramer-Rao bound on the RMS radial error of the objects seen
+twice: the refinement's model (geometry.adjustment.object_variance_bound) evaluated at the
+true cameras and objects, priors included. With sigmas no larger than the observations'
+true noise (``--bearing-sigma`` a constant in degrees, ``--range-sigma``,
+``--true-priors`` for the city's GPS and compass sigma) no estimate from these
+observations and priors can have a smaller RMS error (the model is nearly linear at
+street scale); the RMS error the refinement reaches sits beside it. Without
+``--true-priors`` the refinement takes the map's 2 m / 2 degrees whatever the city's noise,
+and so does the bound.
+
 Run: python benchmarks/refine_map.py [--cameras 96] [--noise 2,2 5,5] [--seed 21]
-         [--range-sigma 0.3 0.1] [--street-cameras 24 48 96]
+         [--range-sigma 0.3 0.1] [--street-cameras 24 48 96] [--bearing-sigma 0.3]
+         [--true-priors]
 """
 
 from __future__ import annotations
@@ -25,6 +36,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -59,14 +71,31 @@ def block_gauge_m(image: np.ndarray, labels: np.ndarray, gps_error: np.ndarray,
     return np.array([np.linalg.norm(mean[block[n_img + k]]) for k in objects]), len(mean)
 
 
-def run(data: Path, range_sigma: float) -> dict[str, float]:
+def refine_options(range_sigma: float, bearing_sigma: float | None,
+                   priors: tuple[float, float] | None):  # noqa: ANN201
+    """The map's RefineOptions with the range prior sigma; bearing_sigma (degrees) a constant
+    bearing sigma instead of the box-width rule; priors (GPS m, compass degrees) for 2 / 2."""
+    from geograph_cli.mapping.refine import RefineOptions
+
+    options = RefineOptions(range_sigma_frac=range_sigma)
+    if bearing_sigma is not None:
+        options = replace(options, bearing_floor_deg=bearing_sigma, bearing_box_frac=0.0,
+                          bearing_range_m=float("inf"))
+    if priors is not None:
+        options = replace(options, sigma_gps_m=priors[0], sigma_heading_deg=priors[1])
+    return options
+
+
+def run(data: Path, range_sigma: float, bearing_sigma: float | None = None,
+        priors: tuple[float, float] | None = None) -> dict[str, float]:
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.geometry import LocalFrame, camera_from_dict
+    from geograph_cli.geometry.adjustment import RefineSettings, object_variance_bound
     from geograph_cli.geometry.projection import box_ground_point, pixel_to_local
     from geograph_cli.mapping.detect import DetectionTable, MapImages
     from geograph_cli.mapping.localize import DetectionPlaces
     from geograph_cli.mapping.merge import fuse_objects
-    from geograph_cli.mapping.refine import RefineOptions, refine_map
+    from geograph_cli.mapping.refine import bearing_sigmas_deg, refine_map
 
     ds = PreparedDataset.open(data)
     cams = sorted(ds.cameras.values(), key=lambda c: c.image_id)
@@ -96,7 +125,7 @@ def run(data: Path, range_sigma: float) -> dict[str, float]:
     before = np.hypot(fused.east - true_pos[:, 0], fused.north - true_pos[:, 1])
     t0 = time.perf_counter()
     refined = refine_map(labels, np.stack([fused.east, fused.north], 1), table, places, images,
-                         RefineOptions(range_sigma_frac=range_sigma))
+                         refine_options(range_sigma, bearing_sigma, priors))
     seconds = time.perf_counter() - t0
     after = np.linalg.norm(refined.obj_pos - true_pos, axis=1)
     with (data.parent / "world" / "truth" / "cameras.csv").open() as fh:
@@ -104,6 +133,15 @@ def run(data: Path, range_sigma: float) -> dict[str, float]:
     te, tn = frame.to_local(np.array([float(true_cam[c.image_id]["lat"]) for c in cams]),
                             np.array([float(true_cam[c.image_id]["lon"]) for c in cams]))
     th = np.array([float(true_cam[c.image_id]["heading_deg"]) for c in cams])
+    options = refine_options(range_sigma, bearing_sigma, priors)
+    variance = object_variance_bound(
+        np.stack([ce, cn], 1), image, labels, bearing,
+        bearing_sigmas_deg(table, images, places, options), np.stack([te - ce, tn - cn], 1),
+        (th - images.heading_deg + 180.0) % 360.0 - 180.0, true_pos,
+        np.linalg.norm(pos - places.cam, axis=1),
+        RefineSettings(sigma_gps_m=options.sigma_gps_m,
+                       sigma_heading_deg=options.sigma_heading_deg,
+                       range_sigma_frac=options.range_sigma_frac))
     seen = np.unique(image)
     cam_before = np.hypot(ce - te, cn - tn)[seen]
     cam_after = np.hypot(ce + refined.camera_shift_m[:, 0] - te,
@@ -121,6 +159,8 @@ def run(data: Path, range_sigma: float) -> dict[str, float]:
     return {"objects": len(ids), "seen_twice": int(two.sum()), "gauge": gauge,
             "blocks": blocks,
             "obj_before": before[two], "obj_after": after[two],
+            "bound_rms": float(np.sqrt(np.mean(variance[two].sum(axis=1)))),
+            "after_rms": float(np.sqrt(np.mean(after[two] ** 2))),
             "cam_before": cam_before, "cam_after": cam_after,
             "head_before": head_before, "head_after": head_after, "seconds": seconds}
 
@@ -136,12 +176,17 @@ def main() -> None:
                          "one block, held by its own GPS")
     ap.add_argument("--range-sigma", type=float, nargs="+", default=[0.3],
                     help="range prior sigmas, fractions of the range (0.3: the map's)")
+    ap.add_argument("--bearing-sigma", type=float,
+                    help="a constant bearing sigma (degrees) instead of the map's box-width rule")
+    ap.add_argument("--true-priors", action="store_true",
+                    help="GPS and compass priors at the city's noise (default: the map's 2 / 2)")
     args = ap.parse_args()
     print("| GPS / heading σ | cameras per street | range σ | objects (≥2 views) "
-          "| object error before → after: mean / median / p90 (m) | blocks | gauge (m) "
+          "| object error before → after: mean / median / p90 (m) | RMS after / bound (m) "
+          "| blocks | gauge (m) "
           "| camera error before → after: mean / p90 (m) "
           "| heading error before → after: mean / p90 (°) | refine s |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
 
     def f(a: np.ndarray) -> str:
         return f"{a.mean():.2f} / {np.median(a):.2f} / {np.quantile(a, 0.9):.2f}"
@@ -155,11 +200,13 @@ def main() -> None:
             with tempfile.TemporaryDirectory() as tmp:
                 data = synth(Path(tmp), args.cameras, gps, heading, args.seed, street)
                 for range_sigma in args.range_sigma:
-                    r = run(data, range_sigma)
+                    r = run(data, range_sigma, args.bearing_sigma,
+                            (gps, heading) if args.true_priors else None)
                     print(f"| {gps:g} m / {heading:g}° | {street} | {range_sigma:g} "
                           f"| {r['objects']} "
                           f"({r['seen_twice']}) | {f(r['obj_before'])} → {f(r['obj_after'])} "
-                          f"| {r['blocks']} | {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
+                          f"| {r['after_rms']:.2f} / {r['bound_rms']:.2f} | {r['blocks']} "
+                          f"| {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
                           f"{g(r['cam_after'])} | {g(r['head_before'])} → "
                           f"{g(r['head_after'])} | {r['seconds']:.1f} |", flush=True)
 

@@ -305,3 +305,61 @@ def test_no_preconditioner_keeps_the_gauss_newton_solution(scene, monkeypatch):
     res = solve(scene)
     assert np.abs(res.camera_shift_m - scene["offsets"]).max() < 0.1
     assert np.abs(res.heading_shift_deg - scene["heading"]).max() < 0.1
+
+
+def test_variance_bound_of_two_perpendicular_rays_from_fixed_cameras() -> None:
+    from geograph_cli.geometry.adjustment import object_variance_bound
+
+    # Cameras held by near-exact priors; each ray is 10 m long, so a bearing sigma s
+    # leaves 10 m * s (radians) across it and nothing along it: east from the first
+    # camera (looking north), north from the second (looking west).
+    gps = np.array([[0.0, 0.0], [10.0, 10.0]])
+    settings = RefineSettings(sigma_gps_m=1e-6, sigma_heading_deg=1e-6)
+    var = object_variance_bound(gps, np.array([0, 1]), np.array([0, 0]),
+                                np.array([0.0, 270.0]), np.array([0.5, 0.5]), np.zeros((2, 2)),
+                                np.zeros(2), np.array([[0.0, 10.0]]), None, settings)
+    across = (10.0 * np.radians(0.5)) ** 2
+    assert var.shape == (1, 2)
+    assert np.allclose(var[0], [across, across], rtol=1e-4)
+
+
+def test_variance_bound_of_one_view_adds_the_gps_and_compass_priors() -> None:
+    from geograph_cli.geometry.adjustment import object_variance_bound
+
+    # One camera 10 m south of its object: east error from GPS, bearing and compass;
+    # north error from GPS and the range prior (sigma 0.2 * 10 m).
+    settings = RefineSettings(sigma_gps_m=1.5, sigma_heading_deg=2.0, range_sigma_frac=0.2)
+    var = object_variance_bound(np.zeros((1, 2)), np.array([0]), np.array([0]),
+                                np.array([0.0]), np.array([1.0]), np.zeros((1, 2)), np.zeros(1),
+                                np.array([[0.0, 10.0], [50.0, 50.0]]), np.array([10.0]),
+                                settings)
+    east = 1.5**2 + (10.0 * np.radians(1.0)) ** 2 + (10.0 * np.radians(2.0)) ** 2
+    north = 1.5**2 + 2.0**2
+    assert np.allclose(var[0], [east, north], rtol=1e-3)
+    assert np.all(np.isinf(var[1]))  # an object no camera sees
+
+
+def test_the_refinement_reaches_the_variance_bound_on_simulated_noise() -> None:
+    from geograph_cli.geometry.adjustment import object_variance_bound
+
+    # Draw GPS, compass and bearing noise at the sigmas the solve is told, many times:
+    # the mean squared object error must come out near the bound (the model is nearly
+    # linear); a sigma wrong by a factor of 2 would put it off by 4.
+    cams, objs, cam_i, obj_i = ladder()
+    settings = RefineSettings(sigma_gps_m=1.5, sigma_heading_deg=1.0, second_solve=False)
+    sigma_b = np.full(len(cam_i), 0.5)
+    rng = np.random.default_rng(7)
+    squared = []
+    for _ in range(30):
+        gps = cams + rng.normal(0.0, 1.5, cams.shape)
+        heading = rng.normal(0.0, 1.0, len(cams))
+        measured = (bearing_deg(cams[cam_i], objs[obj_i]) - heading[cam_i]
+                    + rng.normal(0.0, 0.5, len(cam_i)))
+        res = refine_cameras(gps, cam_i, obj_i, measured, sigma_b, objs, None, settings)
+        squared.append(np.sum((res.object_positions - objs) ** 2, axis=1))
+    gps = cams + rng.normal(0.0, 1.5, cams.shape)
+    bound = object_variance_bound(gps, cam_i, obj_i, bearing_deg(cams[cam_i], objs[obj_i]),
+                                  sigma_b, cams - gps, np.zeros(len(cams)), objs, None,
+                                  settings).sum(axis=1)
+    ratio = np.mean(squared) / np.mean(bound)
+    assert 0.7 < ratio < 1.4, ratio  # 0.91-1.18 over seeds of 60 draws: gauge modes

@@ -729,3 +729,39 @@ def refine_cameras(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object: np.nda
         camera_constrained=sol["constrained"], n_moved_beyond_4sigma=moved,
         n_blocks=n_blocks, n_evaluations=nfev, cost_first=cost_first,
         cost_final=sol["cost"], gps_m=gps)
+
+
+def object_variance_bound(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object: np.ndarray,
+                          bearing_deg: np.ndarray, bearing_sigma_deg: np.ndarray,
+                          camera_shift_m: np.ndarray, heading_shift_deg: np.ndarray,
+                          objects_m: np.ndarray, range_m: np.ndarray | None = None,
+                          settings: RefineSettings | None = None) -> np.ndarray:
+    """Per-object variances (K, 2) m² of inv(JᵀJ) of the refinement's model, evaluated at
+    the cameras (gps_m + camera_shift_m, heading offsets heading_shift_deg degrees) and
+    objects_m (K, 2) given, the priors included, no robust weights.
+
+    At the true cameras and objects, with bearing sigmas (degrees) and
+    settings.range_sigma_frac no larger than the observations' noise and the true GPS and
+    compass sigmas, their sum per object is the Bayesian Cramér-Rao bound on the mean
+    squared radial error of any estimate from these observations (the model is nearly
+    linear at street scale). Arguments as refine_cameras; objects no view sees are inf;
+    over settings.dense_covariance_max_cameras cameras the camera term is sampled, as the
+    refinement's own uncertainty is.
+    """
+    settings = settings or RefineSettings()
+    gps = np.asarray(gps_m, dtype=float).reshape(-1, 2)
+    cam = np.asarray(obs_camera, dtype=np.int64).ravel()
+    obj = np.asarray(obs_object, dtype=np.int64).ravel()
+    bear = np.asarray(bearing_deg, dtype=float).ravel()
+    sig = np.asarray(bearing_sigma_deg, dtype=float).ravel()
+    objects = np.asarray(objects_m, dtype=float).reshape(-1, 2)
+    rng = (np.full(len(cam), np.nan) if range_m is None
+           else np.asarray(range_m, dtype=float).ravel())
+    _check(gps, cam, obj, bear, sig, rng, objects)
+    block = _Block(gps, cam, obj, bear, sig, rng, len(gps), len(objects), settings)
+    cam_par = np.column_stack([np.asarray(camera_shift_m, dtype=float).reshape(-1, 2),
+                               np.asarray(heading_shift_deg, dtype=float).ravel()])
+    x = np.concatenate([cam_par.ravel(), objects.ravel()])
+    var, _ = block.object_variances(x, settings, np.random.default_rng(settings.seed))
+    var[np.bincount(obj, minlength=len(objects)) == 0] = np.inf
+    return var
