@@ -10,7 +10,11 @@ ways, all with the same detector output, fusion, refinement and scoring:
   as today;
 - *true association*: every detection matched to an annotated box (IoU >= 0.5) is one
   object with the other views of its tree, the rest are left alone (dropped by
-  ``--min-views``); then fusion and refinement as today.
+  ``--min-views``); then fusion and refinement as today;
+- *true poses*: the whole map made on the cameras' true positions and headings (priors of
+  5 cm and 0.05 degrees, no track smoothing): what the detector's views give where the
+  poses are known;
+- *true poses and association*: both.
 
 Per city: the association's pairwise precision / recall / F1 over the detections matched
 to a labelled tree (a pair is right when both views are of one tree), the camera error
@@ -26,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -156,15 +161,25 @@ def city_rows(work: Path, name: str, synth_args: list[str], model: Path
         geometry = GeometryEdgeScorer(places.pos, places.cam, table.image)
         return combined_scorer(ModelEdgeScorer(net, images, table, frame), geometry, "mean")
 
+    def tree_scorer(table, frame):  # noqa: ANN001, ANN202
+        return TreeScorer(trees_of(table))
+
+    frame = LocalFrame.around(images.lat, images.lon)
+    true_pos, true_heading = true_poses(work / slug, images, frame)
+    true_lat, true_lon = frame.to_geo(true_pos[:, 0], true_pos[:, 1])
+    posed = replace(images, lat=np.asarray(true_lat), lon=np.asarray(true_lon),
+                    heading_deg=true_heading)
+    exact = {"gps_sigma_m": 0.05, "heading_sigma_deg": 0.05, "smooth_track": False}
     variants = {
-        "today": ({}, None),
-        "true poses for association": ({"edges": "gnn"}, on_true_poses),
-        "true association": ({"edges": "gnn"},
-                             lambda table, frame: TreeScorer(trees_of(table))),
+        "today": ({}, None, images),
+        "true poses for association": ({"edges": "gnn"}, on_true_poses, images),
+        "true association": ({"edges": "gnn"}, tree_scorer, images),
+        "true poses": (exact, None, posed),
+        "true poses and association": ({**exact, "edges": "gnn"}, tree_scorer, posed),
     }
     rows = {}
-    for vname, (fields, scorer_for) in variants.items():
-        result = map_result(loaded, inputs, images, chunks, fields, scorer_for)
+    for vname, (fields, scorer_for, posed_images) in variants.items():
+        result = map_result(loaded, inputs, posed_images, chunks, fields, scorer_for)
         p, r, f = pair_quality(result.labels, trees_of(result.table))
         true_pos, _ = true_poses(work / slug, images, result.frame)
         m = score_objects(map_layers(result)["objects"], truth, model)

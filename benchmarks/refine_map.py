@@ -19,7 +19,8 @@ true cameras and objects, priors included. With sigmas no larger than the observ
 true noise (``--bearing-sigma`` a constant in degrees, ``--range-sigma``,
 ``--true-priors`` for the city's GPS and compass sigma) no estimate from these
 observations and priors can have a smaller RMS error (the model is nearly linear at
-street scale); the RMS error the refinement reaches sits beside it. Without
+street scale); the RMS error the refinement reaches sits beside it, and the bound's mean
+is the mean error of an estimate whose error were that Gaussian. Without
 ``--true-priors`` the refinement takes the map's 2 m / 2 degrees whatever the city's noise,
 and so does the bound.
 
@@ -69,6 +70,14 @@ def block_gauge_m(image: np.ndarray, labels: np.ndarray, gps_error: np.ndarray,
     cams = np.unique(image)
     mean = {b: gps_error[cams[block[cams] == b]].mean(axis=0) for b in np.unique(block[cams])}
     return np.array([np.linalg.norm(mean[block[n_img + k]]) for k in objects]), len(mean)
+
+
+def gaussian_mean_radial_m(variance: np.ndarray, draws: int = 4000) -> float:
+    """Mean over objects of E|e| (m) for e ~ N(0, diag(variance[k])), variance (K, 2) m^2:
+    the mean error of an estimate whose error is the bound's Gaussian (seeded draws)."""
+    z = np.random.default_rng(0).standard_normal((draws, 2))
+    sd = np.sqrt(variance)
+    return float(np.mean([np.hypot(z[:, 0] * a, z[:, 1] * b).mean() for a, b in sd]))
 
 
 def refine_options(range_sigma: float, bearing_sigma: float | None,
@@ -160,6 +169,7 @@ def run(data: Path, range_sigma: float, bearing_sigma: float | None = None,
             "blocks": blocks,
             "obj_before": before[two], "obj_after": after[two],
             "bound_rms": float(np.sqrt(np.mean(variance[two].sum(axis=1)))),
+            "bound_mean": gaussian_mean_radial_m(variance[two]),
             "after_rms": float(np.sqrt(np.mean(after[two] ** 2))),
             "cam_before": cam_before, "cam_after": cam_after,
             "head_before": head_before, "head_after": head_after, "seconds": seconds}
@@ -182,7 +192,8 @@ def main() -> None:
                     help="GPS and compass priors at the city's noise (default: the map's 2 / 2)")
     args = ap.parse_args()
     print("| GPS / heading σ | cameras per street | range σ | objects (≥2 views) "
-          "| object error before → after: mean / median / p90 (m) | RMS after / bound (m) "
+          "| object error before → after: mean / median / p90 (m) "
+          "| RMS after / bound, bound's mean (m) "
           "| blocks | gauge (m) "
           "| camera error before → after: mean / p90 (m) "
           "| heading error before → after: mean / p90 (°) | refine s |")
@@ -205,7 +216,8 @@ def main() -> None:
                     print(f"| {gps:g} m / {heading:g}° | {street} | {range_sigma:g} "
                           f"| {r['objects']} "
                           f"({r['seen_twice']}) | {f(r['obj_before'])} → {f(r['obj_after'])} "
-                          f"| {r['after_rms']:.2f} / {r['bound_rms']:.2f} | {r['blocks']} "
+                          f"| {r['after_rms']:.2f} / {r['bound_rms']:.2f}, "
+                          f"{r['bound_mean']:.2f} | {r['blocks']} "
                           f"| {r['gauge'].mean():.2f} | {g(r['cam_before'])} → "
                           f"{g(r['cam_after'])} | {g(r['head_before'])} → "
                           f"{g(r['head_after'])} | {r['seconds']:.1f} |", flush=True)

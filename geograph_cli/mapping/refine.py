@@ -53,17 +53,20 @@ class RefineOptions:
     """sigma_gps_m: GPS sigma per axis (m); sigma_heading_deg: compass sigma (deg);
     bearing_floor_deg and bearing_box_frac: a detection's bearing sigma is the larger of
     the floor and this fraction of its box's angular width, times 1 + its range /
-    bearing_range_m (far views count less; 15 m was best of 4-30 m and none at 2 and 4 m
-    on the fresh cities: README, Results, "Score cut and far views"); outlier_gate in
-    sigmas;
+    bearing_range_m (far views count less). The detector's bearings err by about 1.7
+    degrees (robust sd against the truth on the fresh cities) at every range, so the
+    default is 2 degrees, no box term, and a mild rise with range (30 m); the box rule
+    of sessions 3-10 (0.1 of the width, floor 0.5, 15 m) gave near views 3x the sigma
+    they have (README, Results, "The bearings weighed as they err");
+    outlier_gate in sigmas;
     range_sigma_frac: the range prior's sigma as a fraction of the range (0.3 suits the
     geo net's ranges, std about 17 % with a pull to the mean)."""
 
     sigma_gps_m: float = 2.0
     sigma_heading_deg: float = 2.0
-    bearing_floor_deg: float = 0.5
-    bearing_box_frac: float = 0.1
-    bearing_range_m: float = 15.0
+    bearing_floor_deg: float = 2.0
+    bearing_box_frac: float = 0.0
+    bearing_range_m: float = 30.0
     outlier_gate: float = 3.0
     range_sigma_frac: float = 0.3
 
