@@ -298,3 +298,19 @@ def test_clustering_scores_split_and_merged_objects() -> None:
     assert s["objects_per_true"] == pytest.approx(1.0 / len(np.unique(ids)))
     # The edge scores are the same in all three runs: edge metrics do not see clustering.
     assert s["edge_f1"] == pytest.approx(1.0)
+
+
+def test_an_object_without_a_class_is_a_data_error_unless_any_class() -> None:
+    truth = _truth([(0, 0), (30, 0)])
+    pred = _pred([(0.5, 0), (30.5, 0)], [0.9, 0.8])
+    pred = PredictedObjects(pred.lat, pred.lon, pred.score, pred.path, ["tree", None])
+    with pytest.raises(DataError, match=r"1 object\(s\) have an empty 'class'.*--any-class"):
+        evaluate_map(pred, truth)
+    assert evaluate_map(pred, truth, any_class=True).metrics.at(4.0).n_tp == 2
+
+
+def test_empty_class_cells_read_as_none(tmp_path) -> None:
+    layer = _objects(3)
+    layer["class"] = ["tree", None, " "]
+    write_layers(tmp_path / "m.geojson", {"objects": layer})
+    assert read_map_objects(tmp_path / "m.geojson").class_name == ["tree", None, None]

@@ -57,13 +57,14 @@ class TruthObjects:
 @dataclass(frozen=True)
 class PredictedObjects:
     """P map objects: lat, lon, score (P,), read from a map file's objects layer;
-    class_name: P names (None: the layer names no class)."""
+    class_name: P names (None: the layer names no class; an entry None: that object's
+    class cell is empty)."""
 
     lat: np.ndarray
     lon: np.ndarray
     score: np.ndarray
     path: Path
-    class_name: list[str] | None = None
+    class_name: list[str | None] | None = None
 
     def __len__(self) -> int:
         return len(self.lat)
@@ -183,10 +184,18 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
         raise DataError(f"column {score_column!r} is not numeric", path=path) from None
     if not np.all(np.isfinite(score)):
         raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
-    names = ([str(c) for c in frame[CLASS_COLUMN]] if CLASS_COLUMN in frame.columns
+    names = ([_class_name(c) for c in frame[CLASS_COLUMN]] if CLASS_COLUMN in frame.columns
              else None)
     return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
                             np.asarray(frame.geometry.x, dtype=float), score, path, names)
+
+
+def _class_name(value: object) -> str | None:
+    """A class cell as text; None for an empty or missing one."""
+    if value is None or (isinstance(value, float) and not np.isfinite(value)):
+        return None
+    text = str(value).strip()
+    return text or None
 
 
 @dataclass(frozen=True)
@@ -256,16 +265,20 @@ def class_codes(pred: PredictedObjects, truth: TruthObjects
     classes share none of the truth's (most likely names that differ, e.g. 'trees' for
     'tree')."""
     assert pred.class_name is not None
+    unnamed = sum(c is None for c in pred.class_name)
+    if unnamed:
+        raise DataError(f"{unnamed} object(s) have an empty {CLASS_COLUMN!r}; fill it or give "
+                        "--any-class to match objects regardless of class", path=pred.path)
     true_names = sorted({c for c, i in zip(truth.class_name, truth.instance_id, strict=True)
                          if i >= 0})
-    map_names = sorted(set(pred.class_name))
+    map_names = sorted({str(c) for c in pred.class_name})
     if map_names and true_names and not set(map_names) & set(true_names):
         raise DataError(f"the map's classes ({', '.join(map_names)}) share none of the "
                         f"truth's ({', '.join(true_names)}); give --any-class to match "
                         "objects regardless of class", path=pred.path)
     names = true_names + [c for c in map_names if c not in true_names]
     code = {c: k for k, c in enumerate(names)}
-    pred_code = np.array([code[c] for c in pred.class_name], dtype=np.int64)
+    pred_code = np.array([code[str(c)] for c in pred.class_name], dtype=np.int64)
     true_code = np.array([code[c] if i >= 0 else -1
                           for c, i in zip(truth.class_name, truth.instance_id, strict=True)],
                          dtype=np.int64)
