@@ -135,15 +135,22 @@ def relative_camera_error(result: MapResult, true_pos: np.ndarray) -> float:
     return float(np.linalg.norm(err[pairs[:, 0]] - err[pairs[:, 1]], axis=1).mean())
 
 
+def detected_city(work: Path, name: str, synth_args: list[str], model: Path) -> tuple:
+    """A city of fresh_cities.py made and detected once (cached under work): the loaded
+    model, map input, MapImages, detection chunks, PreparedDataset and TruthObjects."""
+    data = prepared_city(work, name, synth_args)
+    loaded, inputs, images, chunks = detect_once(model, data, None,
+                                                 work / f"{name.split()[0]}_detections.pkl")
+    dataset = PreparedDataset.open(data)
+    return loaded, inputs, images, chunks, dataset, truth_objects(dataset, None)
+
+
 def city_rows(work: Path, name: str, synth_args: list[str], model: Path
               ) -> dict[str, list[float]]:
     """One city's row per variant: pair P, R, F1, camera error (m), F1@2 m, F1@4 m, MAE."""
     slug = name.split()[0]
-    data = prepared_city(work, name, synth_args)
-    loaded, inputs, images, chunks = detect_once(model, data, None,
-                                                 work / f"{slug}_detections.pkl")
-    dataset = PreparedDataset.open(data)
-    truth = truth_objects(dataset, None)
+    loaded, inputs, images, chunks, dataset, truth = detected_city(work, name, synth_args,
+                                                                   model)
     net = loaded.model
     found: dict[str, np.ndarray] = {}
 

@@ -29,13 +29,11 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from fresh_cities import CITIES, prepared_city
-from map_oracles import detection_trees, true_poses
-from map_sweep import detect_once, map_result
+from fresh_cities import CITIES
+from map_oracles import detected_city, detection_trees, true_poses
+from map_sweep import map_result
 from refine_map import gaussian_mean_radial_m
 
-from geograph_cli.data.index import PreparedDataset
-from geograph_cli.evaluation.map import truth_objects
 from geograph_cli.geometry.adjustment import RefineSettings, object_variance_bound
 from geograph_cli.mapping.refine import RefineOptions, bearing_sigmas_deg
 from geograph_cli.model.reference import REFERENCE_MODEL
@@ -59,11 +57,8 @@ def city_views(work: Path, name: str, synth_args: list[str], model: Path) -> dic
     """One city's views of labelled trees: bearing error (deg), the refinement's sigma
     (deg), range ratio, true range (m), and the bound's variances (K, 2) inputs."""
     slug = name.split()[0]
-    data = prepared_city(work, name, synth_args)
-    loaded, inputs, images, chunks = detect_once(model, data, None,
-                                                 work / f"{slug}_detections.pkl")
-    dataset = PreparedDataset.open(data)
-    truth = truth_objects(dataset, None)
+    loaded, inputs, images, chunks, dataset, truth = detected_city(work, name, synth_args,
+                                                                   model)
     # The GPS fixes as read (no smoothing): the bound's priors are about them.
     result = map_result(loaded, inputs, images, chunks, {"smooth_track": False})
     trees = detection_trees(dataset, result.images, result.table)

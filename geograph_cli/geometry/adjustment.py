@@ -675,6 +675,24 @@ def observation_residuals(gps: np.ndarray, camera_shift_m: np.ndarray,
     return rb, rr
 
 
+def _observations(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object: np.ndarray,
+                  bearing_deg: np.ndarray, bearing_sigma_deg: np.ndarray,
+                  objects_m: np.ndarray, range_m: np.ndarray | None
+                  ) -> tuple[np.ndarray, ...]:
+    """The inputs of refine_cameras as arrays (gps (C, 2), camera, object, bearing, sigma
+    (N,), objects (K, 2), range (N,), NaN for none), checked (_check)."""
+    gps = np.asarray(gps_m, dtype=float).reshape(-1, 2)
+    cam = np.asarray(obs_camera, dtype=np.int64).ravel()
+    obj = np.asarray(obs_object, dtype=np.int64).ravel()
+    bear = np.asarray(bearing_deg, dtype=float).ravel()
+    sig = np.asarray(bearing_sigma_deg, dtype=float).ravel()
+    objects = np.asarray(objects_m, dtype=float).reshape(-1, 2)
+    rng = (np.full(len(cam), np.nan) if range_m is None
+           else np.asarray(range_m, dtype=float).ravel())
+    _check(gps, cam, obj, bear, sig, rng, objects)
+    return gps, cam, obj, bear, sig, objects, rng
+
+
 def refine_cameras(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object: np.ndarray,
                    bearing_deg: np.ndarray, bearing_sigma_deg: np.ndarray,
                    objects_m: np.ndarray, range_m: np.ndarray | None = None,
@@ -690,15 +708,8 @@ def refine_cameras(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object: np.nda
     settings.second_solve, left out of a second solve started from the first solution.
     """
     settings = settings or RefineSettings()
-    gps = np.asarray(gps_m, dtype=float).reshape(-1, 2)
-    cam = np.asarray(obs_camera, dtype=np.int64).ravel()
-    obj = np.asarray(obs_object, dtype=np.int64).ravel()
-    bear = np.asarray(bearing_deg, dtype=float).ravel()
-    sig = np.asarray(bearing_sigma_deg, dtype=float).ravel()
-    init = np.asarray(objects_m, dtype=float).reshape(-1, 2)
-    rng = (np.full(len(cam), np.nan) if range_m is None
-           else np.asarray(range_m, dtype=float).ravel())
-    _check(gps, cam, obj, bear, sig, rng, init)
+    gps, cam, obj, bear, sig, init, rng = _observations(
+        gps_m, obs_camera, obs_object, bearing_deg, bearing_sigma_deg, objects_m, range_m)
     generator = np.random.default_rng(settings.seed)
     use = np.ones(len(cam), dtype=bool)
     zero = np.zeros((len(gps), 3))
@@ -749,15 +760,8 @@ def object_variance_bound(gps_m: np.ndarray, obs_camera: np.ndarray, obs_object:
     refinement's own uncertainty is.
     """
     settings = settings or RefineSettings()
-    gps = np.asarray(gps_m, dtype=float).reshape(-1, 2)
-    cam = np.asarray(obs_camera, dtype=np.int64).ravel()
-    obj = np.asarray(obs_object, dtype=np.int64).ravel()
-    bear = np.asarray(bearing_deg, dtype=float).ravel()
-    sig = np.asarray(bearing_sigma_deg, dtype=float).ravel()
-    objects = np.asarray(objects_m, dtype=float).reshape(-1, 2)
-    rng = (np.full(len(cam), np.nan) if range_m is None
-           else np.asarray(range_m, dtype=float).ravel())
-    _check(gps, cam, obj, bear, sig, rng, objects)
+    gps, cam, obj, bear, sig, objects, rng = _observations(
+        gps_m, obs_camera, obs_object, bearing_deg, bearing_sigma_deg, objects_m, range_m)
     block = _Block(gps, cam, obj, bear, sig, rng, len(gps), len(objects), settings)
     cam_par = np.column_stack([np.asarray(camera_shift_m, dtype=float).reshape(-1, 2),
                                np.asarray(heading_shift_deg, dtype=float).ravel()])
