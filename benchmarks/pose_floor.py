@@ -82,10 +82,11 @@ def city_views(work: Path, name: str, synth_args: list[str], model: Path) -> dic
     true_bearing = np.degrees(np.arctan2(to_tree[:, 0], to_tree[:, 1]))
     bearing_error = (compass_bearing + heading_error[image] - true_bearing + 180.0) % 360.0 \
         - 180.0
-    view_range = np.linalg.norm(result.places.pos[rows] - result.places.cam[rows], axis=1)
+    every_range = np.linalg.norm(result.places.pos - result.places.cam, axis=1)
+    view_range = every_range[rows]
     true_range = np.linalg.norm(to_tree, axis=1)
-    sigma = bearing_sigmas_deg(result.table, result.images, result.places, RefineOptions())
-    box_sigma = bearing_sigmas_deg(result.table, result.images, result.places, BOX_RULE)
+    sigma = bearing_sigmas_deg(result.table, result.images, every_range, RefineOptions())
+    box_sigma = bearing_sigmas_deg(result.table, result.images, every_range, BOX_RULE)
     views = np.bincount(tree, minlength=len(truth))  # pairs are unique: images
     return {"bearing_error": bearing_error, "sigma": sigma[rows], "box_sigma": box_sigma[rows],
             "range_ratio":

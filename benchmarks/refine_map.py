@@ -143,11 +143,11 @@ def run(data: Path, range_sigma: float, bearing_sigma: float | None = None,
                             np.array([float(true_cam[c.image_id]["lon"]) for c in cams]))
     th = np.array([float(true_cam[c.image_id]["heading_deg"]) for c in cams])
     options = refine_options(range_sigma, bearing_sigma, priors)
+    view_range = np.linalg.norm(pos - places.cam, axis=1)
     variance = object_variance_bound(
         np.stack([ce, cn], 1), image, labels, bearing,
-        bearing_sigmas_deg(table, images, places, options), np.stack([te - ce, tn - cn], 1),
-        (th - images.heading_deg + 180.0) % 360.0 - 180.0, true_pos,
-        np.linalg.norm(pos - places.cam, axis=1),
+        bearing_sigmas_deg(table, images, view_range, options), np.stack([te - ce, tn - cn], 1),
+        (th - images.heading_deg + 180.0) % 360.0 - 180.0, true_pos, view_range,
         RefineSettings(sigma_gps_m=options.sigma_gps_m,
                        sigma_heading_deg=options.sigma_heading_deg,
                        range_sigma_frac=options.range_sigma_frac))

@@ -80,16 +80,17 @@ def box_angular_width_deg(table: DetectionTable, images: MapImages) -> np.ndarra
     return np.abs(width) * per_px[table.image] if len(table) else np.zeros(0)
 
 
-def bearing_sigmas_deg(table: DetectionTable, images: MapImages, places: DetectionPlaces,
+def bearing_sigmas_deg(table: DetectionTable, images: MapImages, range_m: np.ndarray,
                        options: RefineOptions) -> np.ndarray:
     """(N,) each detection's bearing sigma, degrees: the larger of the floor and
-    bearing_box_frac of its box's angular width, times 1 + its range / bearing_range_m."""
+    bearing_box_frac of its box's angular width, times 1 + its range (N,) metres, NaN
+    unknown) / bearing_range_m."""
     sigma = np.maximum(options.bearing_floor_deg,
                        options.bearing_box_frac * box_angular_width_deg(table, images))
     # Far views are the least sure: their boxes are small, often cut by nearer objects
     # in line with them, and the ones association gets wrong.
-    rng = np.linalg.norm(places.pos - places.cam, axis=1)
-    return sigma * (1.0 + np.where(np.isfinite(rng), rng, 0.0) / options.bearing_range_m)
+    return sigma * (1.0 + np.where(np.isfinite(range_m), range_m, 0.0) /
+                    options.bearing_range_m)
 
 
 @dataclass
@@ -125,8 +126,8 @@ def refine_map(labels: np.ndarray, obj_pos: np.ndarray, table: DetectionTable,
     gps[table.image] = places.cam
     has = labels >= 0
     rows = np.flatnonzero(has)
-    sigma = bearing_sigmas_deg(table, images, places, options)
     rng = np.linalg.norm(places.pos - places.cam, axis=1)
+    sigma = bearing_sigmas_deg(table, images, rng, options)
     shared = views_per_object(labels, table.image) >= 2
     if not shared.any():  # no camera sees an object another camera sees: nothing to adjust
         zeros = np.zeros(len(labels), dtype=bool)
