@@ -152,11 +152,18 @@ def class_score_cuts(score: np.ndarray, class_index: np.ndarray, min_score: floa
 
 def drop_objects(labels: np.ndarray, keep: np.ndarray) -> np.ndarray:
     """Labels (N,) with the objects not in the mask keep (K,) removed (their detections
-    -1) and the others renumbered 0..k-1 in order."""
+    -1) and the others renumbered 0..k-1 in order. With no object left (K = 0, every
+    detection an outlier) every label is -1: an empty map, not an error."""
+    labels = np.asarray(labels, dtype=np.int64)
+    keep = np.asarray(keep, dtype=bool)
+    out = np.full(labels.shape, -1, dtype=np.int64)
+    has = (labels >= 0) & (labels < len(keep))
+    if not has.any():
+        return out
     new_id = np.cumsum(keep) - 1
-    out = np.where(labels >= 0, np.where(keep[np.maximum(labels, 0)],
-                                         new_id[np.maximum(labels, 0)], -1), -1)
-    return out.astype(np.int64)
+    obj = labels[has]
+    out[has] = np.where(keep[obj], new_id[obj], -1)
+    return out
 
 
 def score_by_evidence(labels: np.ndarray, obj_pos: np.ndarray, det_score_mean: np.ndarray,

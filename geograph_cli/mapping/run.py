@@ -273,8 +273,33 @@ def complete_map(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
                           f"{stats.low_score_dropped} scoring under "
                           f"{stats.score_cut_text()} dropped)")
     stats.mean_views = float(fused.n_views.mean()) if stats.objects else float("nan")
+    reason = empty_map_reason(stats, options)
+    if reason is not None:
+        issue(reason)
     return MapResult(images, ok, table, places, labels, fused, frame, classes, stats,
                      *(shifts or (None, None)))
+
+
+def empty_map_reason(stats: MapStats, options: MapOptions) -> str | None:
+    """Why a map of detections kept no object, in words (None: it kept some, or had no
+    detection to keep, which run_map already reports): an empty map is still written, and
+    its user needs to know which setting emptied it."""
+    if stats.objects or not stats.detections:
+        return None
+    if stats.refine_outliers >= stats.detections:
+        why = ("refinement left every detection out of its object (the GPS or compass "
+               "error may be larger than --gps-sigma / --heading-sigma)")
+    elif stats.few_views_dropped and not stats.low_score_dropped:
+        why = f"every object was seen in fewer than --min-views {options.min_views} image(s)"
+    elif stats.low_score_dropped and not stats.few_views_dropped:
+        why = f"every object scored under the score cut ({stats.score_cut_text()}, --min-score)"
+    elif stats.few_views_dropped or stats.low_score_dropped:
+        why = (f"{stats.few_views_dropped} object(s) were seen in fewer than --min-views "
+               f"{options.min_views} image(s) and {stats.low_score_dropped} scored under the "
+               f"score cut ({stats.score_cut_text()})")
+    else:
+        why = "no detection formed an object"
+    return f"the map has no objects: {why}; it is written empty"
 
 
 def refine_stage(labels: np.ndarray, fused: FusedObjects, table: DetectionTable,
