@@ -21,7 +21,7 @@ import numpy as np
 
 from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame, haversine_m
-from geograph_cli.metrics.detection import box_iou_np, evaluate_detections
+from geograph_cli.metrics.detection import box_iou_np, coco_map, evaluate_detections
 from geograph_cli.metrics.geo import (
     error_stats,
 )
@@ -66,6 +66,7 @@ class SceneEvaluator:
     num_classes: int
     class_names: list[str]
     edge_threshold: float = 0.5
+    coco: bool = False  # also AP@[.5:.95] in summary() (ten matchings: not for every validation)
     predictions: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     truths: list[tuple[np.ndarray, np.ndarray, np.ndarray]] = field(default_factory=list)
     edges: list[SceneEdges] = field(default_factory=list)
@@ -155,6 +156,9 @@ class SceneEvaluator:
         out: dict[str, float] = {}
         det = evaluate_detections(self.predictions, self.truths, self.num_classes)
         out["det_map"] = float(det.map)
+        if self.coco:
+            out["det_map_50_95"] = float(coco_map(self.predictions, self.truths,
+                                                  self.num_classes).map)
         for name, ap in zip(self.class_names, det.ap_per_class, strict=False):
             out[f"det_ap_{name}"] = float(ap)
         reid = reid_metrics(self.edges, self.edge_threshold) if self.edges else None
@@ -197,14 +201,18 @@ class SceneEvaluator:
 
 
 def load_eval_model(run: Path, device: torch.device | None = None) -> LoadedModel:
-    """A run folder or checkpoint -> its GeoGraph model on device (default the CPU;
-    model.loading); RunError for a detector-only run."""
-    from geograph_cli.model.checkpoint import GEOGRAPH_KIND
+    """A run folder or checkpoint -> its model on device (default the CPU; model.loading):
+    a GeoGraph run, or a detector-only run (scored on detection alone)."""
     from geograph_cli.model.loading import load_model
 
-    return load_model(run, device, require=GEOGRAPH_KIND,
-                      refusal="a {kind!r} run cannot re-identify or localise; evaluate a run "
-                              "trained with --stage all")
+    return load_model(run, device)
+
+
+def is_detector_only(loaded: LoadedModel) -> bool:
+    """Whether a loaded model is a detector-stage run (no GNN, no geo net)."""
+    from geograph_cli.model.checkpoint import DETECTOR_KIND
+
+    return loaded.kind == DETECTOR_KIND
 
 
 def split_scenes(dataset: PreparedDataset, split: str | None) -> list[SceneRecord]:
@@ -240,6 +248,7 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
     default the model's) at edge score ``edge_thr`` (default the model's), which is also
     the re-ID metrics' threshold. With geometry, the geometry-only baseline (evaluation.baselines)
     re-associates the same detections from bearings alone and is scored beside it.
+    A detector-only model is scored on detection alone (its re-ID and geo figures are NaN).
     """
     import torch
 
@@ -249,6 +258,8 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
     from geograph_cli.training.samples import AugmentConfig, SceneDataset, collate_scenes
 
     model, cfg = loaded.model, loaded.config
+    detector_only = is_detector_only(loaded)
+    det_cfg = cfg if detector_only else cfg.detector
     shared = set(loaded.classes) & set(dataset.classes)
     if not shared:
         raise DataError(f"the dataset's classes ({', '.join(dataset.classes) or 'none'}) "
@@ -256,15 +267,18 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
                         path=dataset.root)
     scenes = split_scenes(dataset, split)
     data = SceneDataset(scenes, dataset.cameras, dataset.annotations, dataset.image_path,
-                        loaded.classes, cfg.detector.image_size, AugmentConfig.off(),
+                        loaded.classes, det_cfg.image_size, AugmentConfig.off(),
                         max_views=views)
     loader = torch.utils.data.DataLoader(data, batch_size=scenes_per_batch, shuffle=False,
                                          num_workers=0, collate_fn=collate_scenes)
+    geometry = geometry and not detector_only
     names = ["ours"] + (["geometry"] if geometry else [])
-    edge_thr = cfg.edge_threshold if edge_thr is None else edge_thr
-    evaluators = {n: SceneEvaluator(cfg.detector.num_classes, loaded.classes, edge_thr)
+    if edge_thr is None:
+        edge_thr = 0.5 if detector_only else cfg.edge_threshold
+    evaluators = {n: SceneEvaluator(det_cfg.num_classes, loaded.classes, edge_thr, coco=True)
                   for n in names}
-    decoder = DetectionDecoder(cfg.detector)
+    decoder = DetectionDecoder(det_cfg)
+    detector = model if detector_only else model.detector
     seen_images: set[str] = set()
     done = n_views = 0
     device = next(model.parameters()).device
@@ -273,7 +287,12 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
             batch = batch.to(device)
             n_views += batch.num_views
             _add_unseen_detections(evaluators["ours"], batch,
-                                   decoder(model.detector(batch.images)), seen_images)
+                                   decoder(detector(batch.images)), seen_images)
+            done += batch.num_scenes
+            if progress is not None:
+                progress(done, len(scenes))
+            if detector_only:
+                continue
             results = infer_scenes(model, batch, score_thr=score_thr, edge_thr=edge_thr,
                                    cluster=cluster)
             for scene_views_, r in zip(scene_views(batch), results, strict=True):
@@ -285,9 +304,6 @@ def evaluate_model(loaded: LoadedModel, dataset: PreparedDataset, split: str | N
                     evaluators["geometry"].add_association(
                         batch, r.scene, scene_views_, r.view, r.boxes, r.scores,
                         g.edge_scores, g.object_id, g.object_lat, g.object_lon)
-            done += batch.num_scenes
-            if progress is not None:
-                progress(done, len(scenes))
     if geometry:
         # Same detector, same detections: the baseline differs in association only.
         evaluators["geometry"].predictions = evaluators["ours"].predictions

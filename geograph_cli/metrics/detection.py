@@ -176,3 +176,58 @@ def coco_map(predictions: Sequence[Prediction], truths: Sequence[Truth], num_cla
 def _nanmean(values: np.ndarray) -> float:
     finite = values[~np.isnan(values)]
     return float(finite.mean()) if finite.size else float("nan")
+
+
+SIZE_EDGES_PX = (0.0, 16.0, 32.0, 64.0, 128.0, float("inf"))
+
+
+@dataclass(frozen=True)
+class SizeRecall:
+    """Recall of one class by box height: bin k holds ground truths with height in
+    [edges[k], edges[k + 1]) pixels; found (B,) of total (B,) non-difficult boxes."""
+
+    edges_px: tuple[float, ...]
+    found: np.ndarray
+    total: np.ndarray
+
+    @property
+    def recall(self) -> np.ndarray:
+        """(B,) found / total, NaN for an empty bin."""
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(self.total > 0, self.found / np.maximum(self.total, 1), np.nan)
+
+
+def recall_by_size(predictions: Sequence[Prediction], truths: Sequence[Truth], cls: int,
+                   score_threshold: float, iou_threshold: float = 0.5,
+                   edges_px: Sequence[float] = SIZE_EDGES_PX) -> SizeRecall:
+    """Which non-difficult boxes of class cls a detection at score >= score_threshold
+    finds (IoU >= iou_threshold, each detection finding one box, highest score first),
+    counted by the box's height in pixels."""
+    edges = tuple(float(e) for e in edges_px)
+    found = np.zeros(len(edges) - 1, dtype=np.int64)
+    total = np.zeros(len(edges) - 1, dtype=np.int64)
+    for pred, truth in zip(predictions, truths, strict=True):
+        t_boxes = _as_numpy(truth[0], (4,))
+        t_labels = _as_numpy(truth[1]).astype(np.int64)
+        difficult = (np.zeros(len(t_labels), dtype=bool) if truth[2] is None
+                     else _as_numpy(truth[2]).astype(bool))
+        keep = (t_labels == cls) & ~difficult
+        gt = t_boxes[keep]
+        if not len(gt):
+            continue
+        bins = np.clip(np.searchsorted(edges, gt[:, 3] - gt[:, 1], side="right") - 1,
+                       0, len(edges) - 2)
+        np.add.at(total, bins, 1)
+        scores = _as_numpy(pred[1]).astype(np.float64)
+        labels = _as_numpy(pred[2]).astype(np.int64)
+        mine = np.flatnonzero((labels == cls) & (scores >= score_threshold))
+        mine = mine[np.argsort(-scores[mine], kind="stable")]
+        boxes = _as_numpy(pred[0], (4,))
+        taken = np.zeros(len(gt), dtype=bool)
+        for d in mine:
+            iou = np.where(taken, -1.0, box_iou_np(boxes[d:d + 1], gt)[0])
+            best = int(np.argmax(iou))
+            if iou[best] >= iou_threshold:
+                taken[best] = True
+        np.add.at(found, bins[taken], 1)
+    return SizeRecall(edges, found, total)

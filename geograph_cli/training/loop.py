@@ -77,7 +77,7 @@ class TrainConfig:
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> TrainConfig:
         d = dict(d)
-        d["augment"] = AugmentConfig(**d.get("augment", {}))
+        d["augment"] = AugmentConfig.from_dict(d.get("augment", {}))
         return cls(**d)
 
 

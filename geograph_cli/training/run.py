@@ -52,7 +52,7 @@ class TrainJob:
     """One training run: the dataset (opened, and the folder it came from), the run folder,
     the model (its .detector alone for stage 'detector'), how to train, and where from."""
 
-    data: Path
+    data: tuple[Path, ...]  # the prepared folders that dataset was read from
     dataset: PreparedDataset
     out: Path
     model: GeoGraphConfig
@@ -109,8 +109,9 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             if ckpt.classes and list(ckpt.classes) != classes:
                 # Labels are class indices: other names (or another order) would silently
                 # train the checkpoint's class k on the dataset's class k.
+                given = ", ".join(map(str, job.data))
                 raise RunError(f"--resume: {job.out / LAST_NAME} was trained on classes "
-                               f"{', '.join(ckpt.classes)}; --data {job.data} has "
+                               f"{', '.join(ckpt.classes)}; --data {given} has "
                                f"{', '.join(classes)} (resume with the run's own data)")
             saved = TrainConfig.from_dict(ckpt.train_config)
             cfg = replace(saved, epochs=cfg.epochs, max_steps=cfg.max_steps,
@@ -149,7 +150,8 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
         if ctx.is_main:
             (job.out / "config.json").write_text(json.dumps(
                 {"model_kind": task.model_kind, "model": task.model_config(),
-                 "train": cfg.to_dict(), "classes": classes, "data": str(job.data)}, indent=2))
+                 "train": cfg.to_dict(), "classes": classes,
+                 "data": [str(d) for d in job.data]}, indent=2))
         note(f"training stage '{job.train.stage}' on {len(train_set)} scenes "
              f"({len(val_set)} for validation) on {dev}")
         result = trainer.fit()

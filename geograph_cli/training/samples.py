@@ -37,14 +37,39 @@ class AugmentConfig:
     brightness: float = 0.2  # +- fraction
     contrast: float = 0.2  # +- fraction
     saturation: float = 0.2  # +- fraction
+    # Real cameras differ from the renderer in white balance, focus, sensor noise and
+    # compression; each is drawn per view so a detector cannot key on one look.
+    white_balance: float = 0.1  # +- fraction of gain, per colour channel
+    blur: float = 0.3  # probability of a Gaussian blur of sigma 0.5-1.5 px (model input)
+    noise: float = 0.02  # largest sigma of additive Gaussian noise (image in [0, 1])
+    jpeg: float = 0.3  # probability of a JPEG round trip at quality 30-90
+
+    def __post_init__(self) -> None:
+        for name in ("brightness", "contrast", "saturation", "white_balance", "noise"):
+            value = getattr(self, name)
+            if not 0.0 <= value < 1.0:
+                raise ValueError(f"augmentation {name} must be in [0, 1), got {value!r}")
+        for name in ("blur", "jpeg"):
+            value = getattr(self, name)
+            if not 0.0 <= value <= 1.0:
+                raise ValueError(f"augmentation {name} is a probability in [0, 1], "
+                                 f"got {value!r}")
 
     @classmethod
     def off(cls) -> AugmentConfig:
-        return cls(roll=False, brightness=0.0, contrast=0.0, saturation=0.0)
+        return cls(roll=False, brightness=0.0, contrast=0.0, saturation=0.0,
+                   white_balance=0.0, blur=0.0, noise=0.0, jpeg=0.0)
+
+    @classmethod
+    def from_dict(cls, values: dict) -> AugmentConfig:
+        """A saved config; a setting it lacks (saved before that setting existed) is off."""
+        off = cls.off()
+        return cls(**{f: values.get(f, getattr(off, f)) for f in off.__dataclass_fields__})
 
     def any(self) -> bool:
         """Whether any augmentation is on (an image then gives a different input each time)."""
-        return self.roll or bool(self.brightness or self.contrast or self.saturation)
+        return self.roll or bool(self.brightness or self.contrast or self.saturation
+                                 or self.white_balance or self.blur or self.noise or self.jpeg)
 
 
 @dataclass
@@ -108,6 +133,28 @@ def jitter_colours(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generat
     return np.clip(out, 0.0, 1.0).astype(np.float32)
 
 
+def degrade_photo(image: np.ndarray, cfg: AugmentConfig, rng: np.random.Generator
+                  ) -> np.ndarray:
+    """White balance, blur, noise and JPEG artefacts on a float RGB image in [0, 1]."""
+    out = image
+    if cfg.white_balance:
+        gains = 1.0 + rng.uniform(-cfg.white_balance, cfg.white_balance, size=3)
+        out = out * gains.astype(np.float32)
+    if cfg.blur and rng.random() < cfg.blur:
+        out = cv2.GaussianBlur(out, (0, 0), sigmaX=float(rng.uniform(0.5, 1.5)))
+    if cfg.noise:
+        out = out + rng.normal(0.0, rng.uniform(0.0, cfg.noise), size=out.shape)
+    out = np.clip(out, 0.0, 1.0).astype(np.float32)
+    if cfg.jpeg and rng.random() < cfg.jpeg:
+        quality = int(rng.integers(30, 91))
+        bgr = cv2.cvtColor((out * 255.0 + 0.5).astype(np.uint8), cv2.COLOR_RGB2BGR)
+        ok, encoded = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, quality])
+        if ok:
+            decoded = cv2.imdecode(encoded, cv2.IMREAD_COLOR)
+            out = cv2.cvtColor(decoded, cv2.COLOR_BGR2RGB).astype(np.float32) / 255.0
+    return out
+
+
 def load_view(camera: CameraRecord, annotations: Sequence[AnnotationRecord], image_path: Path,
               input_hw: tuple[int, int], class_index: dict[str, int], augment: AugmentConfig,
               rng: np.random.Generator, max_pixels: int | None = DEFAULT_MAX_PIXELS
@@ -129,7 +176,7 @@ def load_view(camera: CameraRecord, annotations: Sequence[AnnotationRecord], ima
     if augment.roll and camera.camera.get("kind") == "equirectangular":
         shift = seam_safe_shift(boxes, in_w, rng) if len(boxes) else int(rng.integers(0, in_w))
         image, boxes, heading = roll_panorama(image, boxes, heading, shift)
-    image = jitter_colours(image, augment, rng)
+    image = degrade_photo(jitter_colours(image, augment, rng), augment, rng)
     return ViewSample(
         image_id=camera.image_id,
         image=image,

@@ -54,7 +54,10 @@ def detector_config(preset: str, classes: list[str], image_size: str | None,
 
 
 def train(
-    data: Path = typer.Option(..., "--data", help="Prepared folder (geograph prepare)."),
+    data: list[Path] = typer.Option(..., "--data",
+                                    help="Prepared folder (geograph prepare); repeat it to "
+                                         "train on several together (e.g. your photos and "
+                                         "a synthetic city)."),
     out: Path = typer.Option(None, "--out", "-o",
                              help="Run folder for checkpoints and logs (default: runs/train, "
                                   "runs/train2, ... under $GEOGRAPH_RUNS or the working "
@@ -110,6 +113,7 @@ def train(
 ) -> None:
     """Train on a prepared dataset's train split, validating on val after every epoch."""
     from geograph_cli.cli.progress import loss_bar
+    from geograph_cli.data.combined import combine_datasets
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.model.checkpoint import LAST_NAME
     from geograph_cli.model.geograph import GeoGraphConfig
@@ -118,7 +122,8 @@ def train(
     from geograph_cli.training.run import TrainJob, train_run
     from geograph_cli.training.samples import AugmentConfig
 
-    existing_path("--data", data)
+    for folder in data:
+        existing_path("--data", folder)
     for name, value in (("--epochs", epochs), ("--scenes-per-batch", scenes_per_batch),
                         ("--lr", lr), ("--gnn-hidden", gnn_hidden), ("--max-pixels", max_pixels)):
         positive(name, value)
@@ -145,10 +150,10 @@ def train(
         info(f"run folder: {out}")
     if resume and not (out / LAST_NAME).is_file():
         raise UsageError(f"--resume: {out / LAST_NAME} does not exist")
-    dataset = PreparedDataset.open(data)
+    dataset = combine_datasets([PreparedDataset.open(folder) for folder in data])
     classes = list(dataset.classes)
     if not classes:
-        raise DataError("the dataset has no annotated classes to train on", path=data)
+        raise DataError("the dataset has no annotated classes to train on", path=data[0])
     det_cfg = detector_config(preset, classes, image_size, backbone, fpn_channels, fpn_cells,
                               head_repeats, pretrained)
     try:
@@ -163,11 +168,11 @@ def train(
                       augment=AugmentConfig.off() if no_augment else AugmentConfig(),
                       calibrate_edges=calibrate_edges)
     if not resume and ctx.is_main:  # only now, with the inputs checked, may --out go
-        output_dir(out, overwrite, inputs=(data, init_detector, weights), markers=RUN_MARKERS,
+        output_dir(out, overwrite, inputs=(*data, init_detector, weights), markers=RUN_MARKERS,
                    what="run folder")
     logging.basicConfig(format="%(message)s")
     set_verbosity(verbosity())  # the library's log lines follow -q / -v
-    job = TrainJob(data, dataset, out, model_cfg, cfg, device,
+    job = TrainJob(tuple(data), dataset, out, model_cfg, cfg, device,
                    None if weights is None else str(weights), init_detector, resume,
                    max_pixels=max_pixels, amp=amp)
     result = train_run(job, ctx, progress=loss_bar, note=info, warn=warn)
