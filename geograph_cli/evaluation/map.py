@@ -15,6 +15,7 @@ neither true nor false, like those on difficult objects.
 from __future__ import annotations
 
 import csv
+from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING
@@ -33,6 +34,8 @@ from geograph_cli.metrics.geo import (
 )
 
 if TYPE_CHECKING:  # geopandas loads when a map is read
+    import geopandas as gpd
+
     from geograph_cli.data.index import PreparedDataset
 
 CLASS_COLUMN = "class"  # the objects layer's class names (export.vector.objects_layer)
@@ -96,28 +99,54 @@ def map_split(path: Path) -> str | None:
     return "all" if settings["split"] is None else str(settings["split"])
 
 
+def _degrees(lat: object, lon: object) -> tuple[float, float] | None:
+    """(lat, lon) as floats when they are finite numbers in -90..90 and -180..180."""
+    try:
+        la, lo = float(lat), float(lon)  # type: ignore[arg-type]
+    except (TypeError, ValueError):
+        return None
+    if not (np.isfinite(la) and np.isfinite(lo) and abs(la) <= 90.0 and abs(lo) <= 180.0):
+        return None
+    return la, lo
+
+
+def _is_nan_pair(lat: object, lon: object) -> bool:
+    return isinstance(lat, float) and isinstance(lon, float) and np.isnan(lat) and np.isnan(lon)
+
+
 def truth_objects(dataset: PreparedDataset, split: str | None,
-                  classes: set[str] | None = None) -> TruthObjects:
+                  classes: set[str] | None = None,
+                  warn: Callable[[str], None] | None = None) -> TruthObjects:
     """The true objects seen in a split's images: unique instance ids with a known position.
 
     An object's position is the mean of its annotations' positions (they agree in every
-    supported format); it is difficult when all its annotations in the split are.
-    DataError when the split has no image or no object with a known position.
+    supported format); it is difficult when all its annotations in the split are. An
+    annotation whose position is not a finite latitude and longitude is left out, counted
+    in one warn(message). DataError when the split has no image or no object with a known
+    position.
     """
     ids = split_image_ids(dataset, split)
     if not ids:
         raise DataError(f"no images in split {split!r}", path=dataset.root)
     found: dict[int, list] = {}
+    bad = 0
     for image_id in sorted(ids):
         for ann in dataset.annotations.get(image_id, []):
-            if ann.instance_id < 0 or not (np.isfinite(ann.obj_lat) and np.isfinite(ann.obj_lon)):
+            if ann.instance_id < 0 or (classes is not None and ann.class_name not in classes):
                 continue
-            if classes is not None and ann.class_name not in classes:
+            place = _degrees(ann.obj_lat, ann.obj_lon)
+            if place is None:
+                # A missing position (nan) is an object of unknown place, as formats without
+                # positions give; anything else unusable is a damaged truth, said once.
+                bad += not _is_nan_pair(ann.obj_lat, ann.obj_lon)
                 continue
             found.setdefault(int(ann.instance_id), []).append(ann)
+    if bad and warn is not None:
+        warn(f"{dataset.root}: {bad} true annotation(s) skipped: their object positions are "
+             "not finite or not a latitude in -90..90 and a longitude in -180..180")
     if not found:
-        raise DataError(f"split {split!r} has no object with an instance id and a known "
-                        "position to score against", path=dataset.root)
+        raise DataError(f"split {split or 'all'!r} has no object with an instance id and a "
+                        "known position to score against", path=dataset.root)
     keys = sorted(found)
     lat = np.array([np.mean([a.obj_lat for a in found[k]]) for k in keys])
     lon = np.array([np.mean([a.obj_lon for a in found[k]]) for k in keys])
@@ -126,14 +155,17 @@ def truth_objects(dataset: PreparedDataset, split: str | None,
                         [found[k][0].class_name for k in keys])
 
 
-def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score"
-                     ) -> PredictedObjects:
+def read_map_objects(path: Path, layer: str = "objects", score_column: str = "score",
+                     warn: Callable[[str], None] | None = None) -> PredictedObjects:
     """The Point objects of a map (.gpkg layer ``layer``, or a single-layer .geojson, .fgb,
     .csv or .kml file) in degrees.
 
     A layer in another CRS is reprojected to EPSG:4326; one without a CRS is refused (its
-    coordinates could be anything). DataError naming the file for a missing layer, a
-    missing or non-numeric score column, or geometry that is not points.
+    coordinates could be anything). DataError naming the file for a missing layer or
+    score column. Rows that cannot be scored (no geometry, not a point, coordinates that
+    are not finite or not a latitude and longitude, a score that is not a finite number)
+    are skipped and counted by reason in one warn(message); DataError when that leaves
+    none of a layer that had rows (an empty layer is an empty map).
     """
     import geopandas as gpd
     import pyogrio
@@ -164,6 +196,10 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
         except Exception as exc:
             raise DataError(f"cannot read layer {layer!r} ({exc.__class__.__name__})",
                             path=path) from exc
+    if not isinstance(frame, gpd.GeoDataFrame) or "geometry" not in dir(frame) \
+            or frame.geometry.name not in frame.columns:
+        raise DataError(f"layer {layer!r} has no geometry column (a table, not a map layer)",
+                        path=path)
     if score_column not in frame.columns:
         raise DataError(f"layer {layer!r} has no {score_column!r} column (columns: "
                         f"{', '.join(c for c in frame.columns if c != 'geometry') or 'none'})",
@@ -172,22 +208,69 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
         raise DataError(f"layer {layer!r} has no coordinate reference system; write it "
                         "in EPSG:4326 or with its CRS", path=path)
     if len(frame) and frame.crs.to_epsg() != 4326:
-        frame = frame.to_crs("EPSG:4326")
-    frame = frame[frame.geometry.notna() & ~frame.geometry.is_empty]
-    if len(frame) and not (frame.geometry.geom_type == "Point").all():
-        kinds = sorted(set(frame.geometry.geom_type) - {"Point"})
-        raise DataError(f"layer {layer!r} holds {', '.join(kinds)} geometry, not points",
-                        path=path)
-    try:
-        score = np.asarray(frame[score_column], dtype=float)
-    except (TypeError, ValueError):
-        raise DataError(f"column {score_column!r} is not numeric", path=path) from None
-    if not np.all(np.isfinite(score)):
-        raise DataError(f"column {score_column!r} has missing or non-finite values", path=path)
+        try:
+            frame = frame.to_crs("EPSG:4326")
+        except Exception as exc:  # pyproj raises its own types for an unusable CRS
+            raise DataError(f"layer {layer!r} cannot be put in EPSG:4326 "
+                            f"({exc.__class__.__name__})", path=path) from exc
+    usable, lat, lon, score, skipped = _usable_rows(frame, score_column)
+    total = len(frame)
+    if skipped and not usable.any():
+        raise DataError(f"layer {layer!r} has no usable object: all {total} skipped "
+                        f"({_counted(skipped)})", path=path)
+    if skipped and warn is not None:
+        warn(f"{path}: {total - int(usable.sum())} of {total} object(s) skipped "
+             f"({_counted(skipped)})")
+    frame = frame[usable]
     names = ([_class_name(c) for c in frame[CLASS_COLUMN]] if CLASS_COLUMN in frame.columns
              else None)
-    return PredictedObjects(np.asarray(frame.geometry.y, dtype=float),
-                            np.asarray(frame.geometry.x, dtype=float), score, path, names)
+    return PredictedObjects(lat[usable], lon[usable], score[usable], path, names)
+
+
+def _counted(reasons: dict[str, int]) -> str:
+    return ", ".join(f"{n} {why}" for why, n in reasons.items())
+
+
+def _usable_rows(frame: gpd.GeoDataFrame, score_column: str
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict[str, int]]:
+    """Which rows of a map layer (in EPSG:4326) can be scored: a point at a finite
+    latitude in -90..90 and longitude in -180..180 with a finite number as its score.
+    Returns (usable (R,) bool, lat, lon, score (R,) with nan where unusable, the count of
+    rows skipped per reason), so that one bad row costs that row, not the map."""
+    import pandas as pd
+
+    n = len(frame)
+    reasons: dict[str, int] = {}
+
+    def skip(rows: np.ndarray, why: str) -> None:
+        count = int(rows.sum())
+        if count:
+            reasons[why] = reasons.get(why, 0) + count
+
+    geom = frame.geometry
+    missing = np.asarray(geom.isna() | geom.is_empty, dtype=bool) if n else np.zeros(0, bool)
+    kinds = np.asarray(geom.geom_type.fillna(""), dtype=object) if n else np.zeros(0, object)
+    point = ~missing & (kinds == "Point")
+    skip(missing, "without geometry")
+    for kind in sorted(set(kinds[~missing & ~point])):
+        skip(~missing & (kinds == kind), f"{kind} geometry, not points")
+    lat, lon = np.full(n, np.nan), np.full(n, np.nan)
+    if point.any():
+        lat[point] = np.asarray(geom[point].y, dtype=float)
+        lon[point] = np.asarray(geom[point].x, dtype=float)
+    finite = np.isfinite(lat) & np.isfinite(lon)
+    skip(point & ~finite, "with non-finite coordinates")
+    inside = finite & (np.abs(lat) <= 90.0) & (np.abs(lon) <= 180.0)
+    skip(point & finite & ~inside, "outside latitude -90..90, longitude -180..180")
+    raw = frame[score_column]
+    score = np.asarray(pd.to_numeric(raw, errors="coerce"), dtype=float) if n \
+        else np.zeros(0)
+    number = np.isfinite(score)
+    text = np.asarray(raw.map(lambda v: isinstance(v, str) and v.strip() != ""), dtype=bool) \
+        if n else np.zeros(0, bool)
+    skip(inside & ~number & text, f"with a {score_column!r} that is not a number")
+    skip(inside & ~number & ~text, f"with a missing or non-finite {score_column!r}")
+    return inside & number, lat, lon, score, reasons
 
 
 def _class_name(value: object) -> str | None:
@@ -331,17 +414,19 @@ def evaluate_map(pred: PredictedObjects, truth: TruthObjects,
 
 
 def evaluate_map_file(pred: Path, truth: Path, split: str | None, max_dist_m: float,
-                      ignore: Path | None = None, any_class: bool = False) -> MapEvaluation:
+                      ignore: Path | None = None, any_class: bool = False,
+                      warn: Callable[[str], None] | None = None) -> MapEvaluation:
     """``geograph eval --haversine``: a map file's objects against a prepared dataset's true
     objects of split, at 2, 4 and 8 m and max_dist_m (metres), within each class unless
     any_class (evaluate_map); ignore: a CSV of unlabelled positions (read_ignore_positions)
     whose predictions count neither way. The counts in the metrics are the dataset's own
     objects'; ignored_positions says how many ignore positions lay within the widest
-    threshold of a prediction (the others cannot matter)."""
+    threshold of a prediction (the others cannot matter). warn(message) hears the map
+    rows and true annotations skipped as unusable."""
     from geograph_cli.data.index import PreparedDataset
 
-    predicted = read_map_objects(pred)
-    truth_set = truth_objects(PreparedDataset.open(truth), split)
+    predicted = read_map_objects(pred, warn=warn)
+    truth_set = truth_objects(PreparedDataset.open(truth), split, warn=warn)
     thresholds = tuple(sorted({2.0, 4.0, 8.0, float(max_dist_m)}))
     if ignore is None:
         return evaluate_map(predicted, truth_set, thresholds, max_dist_m, any_class)

@@ -160,10 +160,19 @@ class PRCurve:
     average_precision: float
 
 
+# The bounds of a coordinate by the end of its name: the readers (evaluation.map) skip rows
+# outside them, so a value beyond them here is a caller's bug, said plainly rather than
+# as a projection failing further on.
+_DEGREE_LIMITS = {"lat": 90.0, "lon": 180.0}
+
+
 def _as_1d(name: str, values: np.ndarray | Sequence[float], dtype: type = float) -> np.ndarray:
     arr = np.asarray(values, dtype=dtype).reshape(-1)
     if dtype is float and not np.all(np.isfinite(arr)):
         raise ValueError(f"{name} contains non-finite values")
+    limit = _DEGREE_LIMITS.get(name.rsplit("_", 1)[-1])
+    if limit is not None and len(arr) and float(np.max(np.abs(arr))) > limit:
+        raise ValueError(f"{name} holds values outside -{limit:g}..{limit:g} degrees")
     return arr
 
 

@@ -124,7 +124,8 @@ def eval_command(
     if haversine is not None:
         from geograph_cli.evaluation.map import evaluate_map_file
 
-        ev = evaluate_map_file(haversine, truth, split_name, max_dist, ignore, any_class)
+        ev = evaluate_map_file(haversine, truth, split_name, max_dist, ignore, any_class,
+                               warn=warn)
         title = f"map {haversine.name} vs split {split}"
         if not ev.by_class:
             title += " (any class)"
