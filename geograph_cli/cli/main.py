@@ -21,6 +21,7 @@ from geograph_cli.cli import commands, console
 from geograph_cli.cli.invocation import set_command_line
 from geograph_cli.cli.options import GeoCommand, GeoGroup
 from geograph_cli.errors import GeoGraphError
+from geograph_cli.files import environment_error
 
 # The order commands are listed in `geograph --help`: the order of the workflow.
 WORKFLOW_ORDER = ("synth", "prepare", "group", "train", "map", "eval", "view", "triangulate",
@@ -107,6 +108,14 @@ def run(argv: Sequence[str] | None = None) -> None:
     except KeyboardInterrupt:
         print(f"{where}: interrupted", file=sys.stderr)
         sys.exit(130)
+    except OSError as exc:
+        # The disk full or a name too long where no writer turned it into a RunError:
+        # still the machine's problem, not a bug (any other OSError keeps its traceback).
+        line = environment_error(exc)
+        if line is None:
+            raise
+        print(f"{where}: error: {line}", file=sys.stderr)
+        sys.exit(1)
     sys.exit(result if isinstance(result, int) else 0)
 
 

@@ -7,6 +7,7 @@ from collections.abc import Sequence
 from pathlib import Path
 
 from geograph_cli.errors import UsageError
+from geograph_cli.files import name_too_long, printable
 
 
 def positive(name: str, value: float) -> None:
@@ -76,7 +77,11 @@ def output_dir(path: Path, overwrite: bool, inputs: Sequence[Path | None] = (),
 
 
 def output_file(path: Path, overwrite: bool) -> None:
-    """Require that an output file is absent or may be replaced (--overwrite)."""
+    """Require that an output file is absent or may be replaced (--overwrite), and that
+    its name fits the file system (checked before any work)."""
+    why = name_too_long(path, tail=0)
+    if why is not None:
+        raise UsageError(f"{printable(path)}: {why}")
     if path.exists() and not overwrite:
         raise UsageError(f"{path} exists (use --overwrite to replace it)")
     if path.is_dir():

@@ -10,7 +10,10 @@ Layers of ``DATA/index.gpkg`` (all geometry in EPSG:4326, longitude/latitude deg
 - ``meta``: a key/value attribute table (format_version, classes, created_by, ...).
 
 It opens in QGIS or ``geopandas.read_file(path, layer="cameras")``. Every write goes to a
-temporary file beside the index and is renamed over it, so a reader never sees half a file.
+temporary file beside the index and is renamed over it, so a reader never sees half a file;
+a write that fails (the disk full) is a RunError naming the index. A GeoPackage holds
+UTF-8 text only: ``drop_undecodable`` takes the images whose file name is not UTF-8 out
+of a reader's records, as skipped items, before they reach it.
 """
 
 from __future__ import annotations
@@ -26,6 +29,7 @@ from pathlib import Path
 import geopandas as gpd
 import pandas as pd
 import pyogrio
+import pyogrio.errors
 from shapely.geometry import MultiPoint, Point
 
 from geograph_cli import __version__
@@ -34,12 +38,59 @@ from geograph_cli.data.records import (
     CameraRecord,
     DatasetRecords,
     SceneRecord,
+    SkippedItem,
 )
-from geograph_cli.errors import DataError
+from geograph_cli.errors import DataError, RunError
+from geograph_cli.files import printable, release_staging, undecodable, write_failure
 
 INDEX_NAME = "index.gpkg"
 FORMAT_VERSION = 1
 CRS = "EPSG:4326"
+NOT_UTF8 = "not UTF-8"  # the skip reason's category (the summary counts it)
+_WRITE_ERRORS = (OSError, pyogrio.errors.DataSourceError, pyogrio.errors.DataLayerError,
+                 pyogrio.errors.FieldError, pyogrio.errors.GeometryError,
+                 pyogrio.errors.FeatureError)
+
+
+def drop_undecodable(records: DatasetRecords, strict: bool = False) -> int:
+    """Move the cameras whose image id or path is not UTF-8 (a file name from another
+    system: Python keeps its bytes as lone surrogates) to records.skipped, with their
+    annotations and scene memberships; annotations whose class name is not UTF-8 too.
+    strict: DataError naming the first instead. Returns how many items were dropped."""
+    def refuse(path: str, what: str) -> None:
+        if strict:
+            raise DataError(f"{what} is not valid UTF-8: rename it", path=printable(path))
+        records.skipped.append(SkippedItem(printable(path), f"{NOT_UTF8}: {what} (rename "
+                                                            "it to use it)"))
+
+    before = len(records.skipped)
+    bad_images = set()
+    kept = []
+    for cam in records.cameras:
+        if undecodable(cam.image_id) or undecodable(cam.image_path):
+            bad_images.add(cam.image_id)
+            refuse(cam.image_path, "the file name")
+        else:
+            kept.append(cam)
+    records.cameras = kept
+    annotations = []
+    for ann in records.annotations:
+        if ann.image_id in bad_images or undecodable(ann.image_id):
+            continue
+        if undecodable(ann.class_name):
+            refuse(ann.image_id, f"the class name {printable(ann.class_name)!r}")
+            continue
+        annotations.append(ann)
+    records.annotations = annotations
+    scenes = []
+    for scene in records.scenes:
+        members = [i for i in scene.image_ids if i not in bad_images and not undecodable(i)]
+        if members and not undecodable(scene.scene_id):
+            scenes.append(SceneRecord(scene.scene_id, members, scene.split, scene.source)
+                          if len(members) < len(scene.image_ids) else scene)
+    records.scenes = scenes
+    records.notes = [printable(note) for note in records.notes]  # they may name the files
+    return len(records.skipped) - before
 
 
 def _cameras_frame(cameras: Sequence[CameraRecord]) -> gpd.GeoDataFrame:
@@ -107,27 +158,38 @@ def _write_gpkg(path: Path, records: DatasetRecords, meta: dict[str, str]) -> No
     pyogrio.write_dataframe(_meta_frame(meta), path, layer="meta", driver="GPKG")
 
 
-def _atomic_write(out_dir: Path, records: DatasetRecords, meta: dict[str, str]) -> Path:
-    out_dir.mkdir(parents=True, exist_ok=True)
+def _atomic_write(out_dir: Path, records: DatasetRecords, meta: dict[str, str],
+                  shown_as: Path | None = None) -> Path:
     target = out_dir / INDEX_NAME
-    fd, tmp_name = tempfile.mkstemp(prefix=".index-tmp-", suffix=".gpkg", dir=out_dir)
-    os.close(fd)
-    tmp = Path(tmp_name)
-    tmp.unlink()  # GDAL wants to create the file itself
+    tmp = None
     try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        # GDAL's GPKG driver wants the .gpkg suffix (and to create the file itself).
+        fd, name = tempfile.mkstemp(prefix=".index-tmp-", suffix=".gpkg", dir=out_dir)
+        os.close(fd)
+        tmp = Path(name)
+        tmp.unlink()
         _write_gpkg(tmp, records, meta)
         os.replace(tmp, target)
+    except _WRITE_ERRORS as exc:
+        raise RunError(write_failure(shown_as or target, exc)) from exc
     finally:
-        tmp.unlink(missing_ok=True)
+        if tmp is not None:
+            for leftover in (tmp, tmp.with_name(tmp.name + "-journal"),
+                             tmp.with_name(tmp.name + "-wal")):
+                release_staging(leftover)
     return target
 
 
 def write_index(records: DatasetRecords, out_dir: Path, classes: list[str],
-                extra_meta: dict[str, str] | None = None) -> Path:
+                extra_meta: dict[str, str] | None = None,
+                shown_as: Path | None = None) -> Path:
     """Write records as ``out_dir/index.gpkg`` (temp file, then renamed); returns its path.
 
     classes: the class names in model order (class index = position). extra_meta: further
-    key/value pairs for the meta table (source format, notes).
+    key/value pairs for the meta table (source format, notes). RunError naming the index
+    (shown_as: the name to give it, when out_dir is a staging folder) if it cannot be
+    written.
     """
     meta = {
         "format_version": str(FORMAT_VERSION),
@@ -135,7 +197,8 @@ def write_index(records: DatasetRecords, out_dir: Path, classes: list[str],
         "created_by": f"geograph {__version__}",
     }
     meta.update(extra_meta or {})
-    return _atomic_write(Path(out_dir), records, meta)
+    meta = {key: printable(value) for key, value in meta.items()}  # SRC's own name too
+    return _atomic_write(Path(out_dir), records, meta, shown_as)
 
 
 def _read_layer(path: Path, layer: str) -> gpd.GeoDataFrame | pd.DataFrame:

@@ -5,7 +5,10 @@ end, so an interrupted or failed run leaves no half-written DATA (and an existin
 only replaced, with --overwrite, once the new one is complete). The two renames of that
 swap run with Ctrl-C held back; should the process die between them all the same (kill -9,
 power loss), the next ``prepare`` to the same DATA puts the old copy back from its hidden
-``.DATA.old-*`` folder first.
+``.DATA.old-*`` folder first. A staging folder left by a killed run is removed by the next
+run writing the same DATA (files.remove_stale_staging); a write that fails (the disk full)
+is a RunError naming DATA, with nothing left behind. Images whose file name is not UTF-8
+are skipped and counted (index.drop_undecodable): the index holds UTF-8 text only.
 
 --overwrite replaces only a folder that is a prepared dataset (it holds ``index.gpkg``),
 never SRC or a folder that contains SRC or the images the new index refers to.
@@ -13,20 +16,30 @@ never SRC or a folder that contains SRC or the images the new index refers to.
 
 from __future__ import annotations
 
+import errno
 import os
 import shutil
 import statistics
-import tempfile
 import uuid
 from collections import Counter, defaultdict
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 from geograph_cli.data.imageinfo import IMAGE_SUFFIXES, ReadLimits, reason_category
-from geograph_cli.data.index import INDEX_NAME, write_index
+from geograph_cli.data.index import INDEX_NAME, drop_undecodable, write_index
 from geograph_cli.data.records import NO_INSTANCE, DatasetRecords, SkippedItem
-from geograph_cli.errors import DataError, UsageError
-from geograph_cli.files import apply_umask, swap_folder_into_place
+from geograph_cli.errors import DataError, RunError, UsageError
+from geograph_cli.files import (
+    apply_umask,
+    backup_prefix,
+    make_staging_dir,
+    release_staging,
+    swap_folder_into_place,
+    write_failure,
+)
+
+# A copy that fails with one of these failed at DATA, not at the image read.
+_OUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.ENAMETOOLONG)
 
 FORMATS = ("auto", "pasadena", "coco", "folder")
 
@@ -207,6 +220,8 @@ def _place_images(records: DatasetRecords, src: Path, staging: Path, out: Path,
             try:
                 shutil.copy2(image, target)
             except OSError as exc:
+                if exc.errno in _OUT_ERRNOS:
+                    raise RunError(write_failure(out / rel, exc)) from exc
                 raise DataError(f"cannot copy the image into DATA ({exc.strerror})",
                                 path=image) from exc
             apply_umask(target, directory=False)
@@ -230,7 +245,7 @@ def _drop_unknown_scene_members(records: DatasetRecords) -> None:
 def _swap_into_place(staging: Path, out: Path) -> None:
     """Rename staging to out (files.swap_folder_into_place); an existing out is moved aside
     to .OUT.old-*/, which recover_interrupted_swap undoes after a harder kill."""
-    swap_folder_into_place(staging, out, f".{out.name}.old-")
+    swap_folder_into_place(staging, out, backup_prefix(out))
 
 
 def recover_interrupted_swap(out: Path) -> str | None:
@@ -238,7 +253,7 @@ def recover_interrupted_swap(out: Path) -> str | None:
     replaced; returns a note saying so, or None when there was nothing to recover."""
     if out.exists() or not out.parent.is_dir():
         return None
-    hidden = sorted((p / out.name for p in out.parent.glob(f".{out.name}.old-*")
+    hidden = sorted((p / out.name for p in out.parent.glob(f"{backup_prefix(out)}*")
                      if (p / out.name / INDEX_NAME).is_file()),
                     key=lambda p: p.stat().st_mtime)
     if not hidden:
@@ -277,6 +292,7 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
                          f"annotation(s) ({fmt}), {len(records.skipped)} skipped")
     if recovered:
         records.notes.insert(0, recovered)
+    drop_undecodable(records, strict=strict)
     if not records.cameras:
         reasons = Counter(reason_category(s.reason) for s in records.skipped)
         detail = ", ".join(f"{n} {r}" for r, n in reasons.most_common()) or "none found"
@@ -285,8 +301,11 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
     if not copy:
         _check_images_outside(records, src, out)
     classes = class_order(records)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    staging = Path(tempfile.mkdtemp(prefix=f".{out.name}.tmp-", dir=out.parent))
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        staging = make_staging_dir(out)
+    except OSError as exc:
+        raise RunError(write_failure(out, exc)) from exc
     try:
         apply_umask(staging, directory=True)  # mkdtemp makes it 0700; DATA gets the umask
         if copy:
@@ -297,10 +316,12 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
         progress.begin("index")
         write_index(records, staging, classes,
                     extra_meta={"source_format": fmt, "source_path": str(src),
-                                "notes": "\n".join(records.notes)})
+                                "notes": "\n".join(records.notes)},
+                    shown_as=out / INDEX_NAME)
         _swap_into_place(staging, out)
         progress.end("index", f"{out / INDEX_NAME}")
+    except OSError as exc:
+        raise RunError(write_failure(out, exc)) from exc
     finally:
-        if staging.exists():
-            shutil.rmtree(staging, ignore_errors=True)
+        release_staging(staging)
     return summarise(records, src, out, fmt, classes)

@@ -8,16 +8,21 @@ all_layers every layer goes to ``<stem>.<layer><suffix>`` beside it. A CSV has `
 any other geometry. ``read_layer`` reads each format back to the same columns.
 
 Every layer is EPSG:4326 (lon, lat). A write goes to a temporary folder beside the target
-and is moved into place with ``os.replace`` only once every file is complete, so a crash
-or a full disk never leaves a half-written map behind.
+(files.make_staging_dir) and is moved into place with ``os.replace`` only once every file
+is complete, so a crash or a full disk never leaves a half-written map behind; a failed
+write is a RunError naming the file and why (the disk full, the name too long).
+
+A CSV text cell that a spreadsheet would run as a formula (it starts with = + - @, tab or
+CR: an image named ``=HYPERLINK(...).jpg``) is written with a leading ``'``
+(files.spreadsheet_text) and read back without it. GeoJSON and KML keep no columns for a
+layer without features: ``read_layer`` gives such a layer of ours its columns back
+(``LAYER_COLUMNS``), so an empty map reads as an empty map in every format.
 """
 
 from __future__ import annotations
 
 import os
 import re
-import shutil
-import tempfile
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
@@ -29,7 +34,16 @@ import pyogrio.errors
 import shapely
 
 from geograph_cli.errors import DataError, RunError, UsageError
-from geograph_cli.files import apply_umask
+from geograph_cli.files import (
+    apply_umask,
+    make_staging_dir,
+    name_too_long,
+    plain_text,
+    printable,
+    release_staging,
+    spreadsheet_text,
+    write_failure,
+)
 
 CRS = "EPSG:4326"
 # suffix -> GDAL driver; only GPKG holds several layers (and attribute tables) in one file.
@@ -53,7 +67,16 @@ def check_suffix(path: Path, what: str = "") -> str:
     if suffix not in SUFFIXES:
         raise UsageError(f"{what + ' ' if what else ''}{path}: unsupported map format "
                          f"{Path(path).suffix or '(none)'} (use {', '.join(SUFFIXES)})")
+    check_name_fits(path, what)
     return suffix
+
+
+def check_name_fits(path: Path, what: str = "") -> None:
+    """UsageError (before any work) for an output whose name the file system cannot hold
+    together with the names written beside it (files.name_too_long)."""
+    why = name_too_long(path)
+    if why is not None:
+        raise UsageError(f"{what + ' ' if what else ''}{printable(path)}: {why}")
 
 
 def layer_paths(path: Path, layer_names: Sequence[str], all_layers: bool = False
@@ -69,7 +92,11 @@ def layer_paths(path: Path, layer_names: Sequence[str], all_layers: bool = False
     if suffix in MULTI_LAYER:
         return {name: path for name in layer_names}
     if all_layers:
-        return {name: path.with_name(f"{path.stem}.{name}{path.suffix}") for name in layer_names}
+        targets = {name: path.with_name(f"{path.stem}.{name}{path.suffix}")
+                   for name in layer_names}
+        for target in targets.values():
+            check_name_fits(target)
+        return targets
     first = PRIMARY_LAYER if PRIMARY_LAYER in layer_names else layer_names[0]
     return {first: path}
 
@@ -94,9 +121,12 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
             raise UsageError(f"{target} is a folder, not a file")
         if target.exists() and not overwrite:
             raise UsageError(f"{target} exists (use --overwrite to replace it)")
-    path.parent.mkdir(parents=True, exist_ok=True)
     driver = SUFFIXES[path.suffix.lower()]
-    staging = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        staging = make_staging_dir(path)
+    except OSError as exc:
+        raise RunError(write_failure(path, exc)) from exc
     try:
         staged: dict[Path, Path] = {}
         for name, target in targets.items():
@@ -105,7 +135,7 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
             try:
                 _write_one(frame, tmp, name, driver)
             except _WRITE_ERRORS as exc:
-                raise RunError(f"could not write layer {name!r} to {target}: {exc}") from exc
+                raise RunError(f"layer {name!r}: {write_failure(target, exc)}") from exc
         if driver == "GPKG":
             for name, table in (tables or {}).items():
                 if not _LAYER_NAME.match(name) or name in layers:
@@ -114,21 +144,23 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
                     pyogrio.write_dataframe(table, staging / path.name, layer=name,
                                             driver="GPKG")
                 except _WRITE_ERRORS as exc:
-                    raise RunError(f"could not write table {name!r} to {path}: {exc}") \
-                        from exc
+                    raise RunError(f"table {name!r}: {write_failure(path, exc)}") from exc
         for target, tmp in staged.items():
-            if tmp.is_file():
-                apply_umask(tmp, directory=False)
-            os.replace(tmp, target)
+            try:
+                if tmp.is_file():
+                    apply_umask(tmp, directory=False)
+                os.replace(tmp, target)
+            except OSError as exc:
+                raise RunError(write_failure(target, exc)) from exc
         return sorted(staged)
     finally:
-        shutil.rmtree(staging, ignore_errors=True)
+        release_staging(staging)
 
 
 def _write_one(frame: gpd.GeoDataFrame, tmp: Path, name: str, driver: str) -> None:
     """One layer into tmp with the driver (tmp may already hold other GPKG layers)."""
     if driver == "CSV":
-        _csv_frame(frame).to_csv(tmp, index=False)
+        write_csv_frame(_csv_frame(frame), tmp)
     elif driver == "KML":
         # KML's schema has no 64-bit integers (GDAL would write them as strings).
         kml = frame.copy()
@@ -154,6 +186,30 @@ def _csv_frame(frame: gpd.GeoDataFrame) -> pd.DataFrame:
     return attributes.assign(wkt=shapely.to_wkt(geometry.to_numpy(), rounding_precision=-1))
 
 
+def spreadsheet_safe(table: pd.DataFrame) -> pd.DataFrame:
+    """table with every text cell (and column name) that a spreadsheet would run as a
+    formula quoted (files.spreadsheet_text); numbers stay numbers."""
+    out = table.rename(columns=lambda c: spreadsheet_text(c) if isinstance(c, str) else c)
+    for column in out.columns:
+        if out[column].dtype.kind in "OSU" or isinstance(out[column].dtype, pd.StringDtype):
+            out[column] = out[column].map(spreadsheet_text).astype(out[column].dtype)
+    return out
+
+
+def write_csv_frame(table: pd.DataFrame, path: Path) -> None:
+    """The one way a table goes to a CSV file: formula starts quoted (spreadsheet_safe)."""
+    spreadsheet_safe(table).to_csv(path, index=False)
+
+
+def _unquoted(table: pd.DataFrame) -> pd.DataFrame:
+    """spreadsheet_safe undone on a CSV read back."""
+    table = table.rename(columns=lambda c: plain_text(c) if isinstance(c, str) else c)
+    for column in table.columns:
+        if table[column].dtype.kind == "O":
+            table[column] = table[column].map(plain_text)
+    return table
+
+
 def read_layer(path: Path, layer: str | None = None) -> gpd.GeoDataFrame:
     """A map layer of any supported format as written by write_layers (EPSG:4326 for
     .csv and .kml; the file's own CRS otherwise). layer: a .gpkg layer (None: the first).
@@ -164,17 +220,19 @@ def read_layer(path: Path, layer: str | None = None) -> gpd.GeoDataFrame:
     suffix = check_suffix(path)
     try:
         if suffix == ".csv":
-            table = pd.read_csv(path, keep_default_na=True)
+            table = _unquoted(pd.read_csv(path, keep_default_na=True))
             if {"lat", "lon"} <= set(table.columns):
                 points = shapely.points(table.pop("lon").to_numpy(float),
                                         table.pop("lat").to_numpy(float))
-                return gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(points, crs=CRS))
-            if "wkt" in table.columns:
+                frame = gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(points, crs=CRS))
+            elif "wkt" in table.columns:
                 shapes = shapely.from_wkt(table.pop("wkt").to_numpy(str))
-                return gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(shapes, crs=CRS))
-            raise DataError("a map CSV needs lat and lon (or wkt) columns", path=path)
-        frame = gpd.read_file(path, layer=layer if suffix in MULTI_LAYER else None,
-                              engine="pyogrio")
+                frame = gpd.GeoDataFrame(table, geometry=gpd.GeoSeries(shapes, crs=CRS))
+            else:
+                raise DataError("a map CSV needs lat and lon (or wkt) columns", path=path)
+        else:
+            frame = gpd.read_file(path, layer=layer if suffix in MULTI_LAYER else None,
+                                  engine="pyogrio")
     except (OSError, ValueError, pd.errors.ParserError, pyogrio.errors.DataSourceError,
             pyogrio.errors.DataLayerError, shapely.errors.GEOSException) as exc:
         if isinstance(exc, DataError):
@@ -185,7 +243,33 @@ def read_layer(path: Path, layer: str | None = None) -> gpd.GeoDataFrame:
         frame = frame.drop(columns=[c for c in (*_KML_COLUMNS, "id") if c in frame.columns])
         frame = frame.rename(columns={"id2": "id"})
         frame = frame.set_geometry(shapely.force_2d(frame.geometry.to_numpy()), crs=CRS)
+    if len(frame) == 0 and suffix not in MULTI_LAYER:
+        frame = _with_layer_columns(frame, path)
     return frame
+
+
+def _with_layer_columns(frame: gpd.GeoDataFrame, path: Path) -> gpd.GeoDataFrame:
+    """An empty layer of ours with its columns (GeoJSON and KML keep none when there is no
+    feature; a CSV keeps them untyped): the layer's name is the file's layer name."""
+    try:
+        names = [str(n) for n in pyogrio.list_layers(path)[:, 0]] if \
+            path.suffix.lower() != ".csv" else []
+    except (OSError, pyogrio.errors.DataSourceError):
+        names = []
+    have = set(frame.columns) - {frame.geometry.name}
+    name = next((n for n in names if n in LAYER_COLUMNS), None)
+    if name is None and have:  # a CSV, or a layer named otherwise: by the columns it has
+        fits = [n for n, columns in LAYER_COLUMNS.items() if set(columns) <= have]
+        name = max(fits, key=lambda n: len(LAYER_COLUMNS[n]), default=None)
+    elif name is None:
+        name = PRIMARY_LAYER
+    if name is None:
+        return frame
+    out = {column: pd.Series([], dtype=dtype) for column, dtype in LAYER_COLUMNS[name].items()}
+    for column in frame.columns:
+        if column != frame.geometry.name and column not in out:
+            out[column] = frame[column]
+    return gpd.GeoDataFrame(out, geometry=gpd.GeoSeries([], crs=frame.crs or CRS))
 
 
 def read_meta(path: Path) -> dict[str, str]:
@@ -327,3 +411,21 @@ def rays_layer(cam_lat: np.ndarray, cam_lon: np.ndarray, end_lat: np.ndarray,
         arr = np.asarray(values).reshape(-1)
         data[name] = _finite_or_nan(arr) if arr.dtype.kind == "f" else arr
     return gpd.GeoDataFrame(data, geometry=gpd.GeoSeries(lines, crs=CRS))
+
+
+def _layer_columns() -> dict[str, dict[str, object]]:
+    """Each map layer's own columns and their dtypes, as the layer builders make them."""
+    none = np.zeros(0)
+    layers = {
+        "objects": objects_layer(none, none, none, none.astype(int), none, []),
+        "detections": detections_layer([], np.zeros((0, 4)), none, none.astype(int), none,
+                                       none, []),
+        "cameras": cameras_layer(none, none, none, []),
+        "rays": rays_layer(none, none, none, none, none.astype(int),
+                           {"image": np.array([], dtype=object), "bearing_deg": none}),
+    }
+    return {name: {c: layer[c].dtype for c in layer.columns if c != layer.geometry.name}
+            for name, layer in layers.items()}
+
+
+LAYER_COLUMNS = _layer_columns()

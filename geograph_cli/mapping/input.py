@@ -48,7 +48,7 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
     """
     from geograph_cli.data.folder import read_folder
     from geograph_cli.data.grouping import group_cameras
-    from geograph_cli.data.index import INDEX_NAME, PreparedDataset
+    from geograph_cli.data.index import INDEX_NAME, PreparedDataset, drop_undecodable
 
     src = Path(src)
     skipped: list[SkippedItem] = []
@@ -70,6 +70,7 @@ def read_map_input(src: Path, split: str | None = None, limit: int | None = None
 
         limits = ReadLimits() if max_pixels is None else ReadLimits(max_pixels=max_pixels)
         records = read_folder(src.resolve(), limits=limits)
+        drop_undecodable(records)  # the map's layers hold UTF-8 text only
         skipped.extend(records.skipped)
         notes.extend(records.notes)
         cams = records.cameras

@@ -12,10 +12,17 @@ image changes its size or mtime); a listed chunk that is missing or damaged (a t
 
 ``OUT.partial/lock`` is held (fcntl.flock) while a run uses the store: a second run on
 the same OUT, --overwrite included, is refused instead of deleting a running run's files.
+Holding it, a run also removes the staging folders a killed run left beside OUT.
+
+A store either holds a manifest or is not there: a fresh store whose manifest cannot be
+written (the disk full) is removed again, so the advice after a failure is one: a chunk
+that cannot be written leaves the manifest as it was (continue with --resume once there
+is space); a store without a manifest holds nothing to resume (run again, no --resume).
 """
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import json
 import os
@@ -29,8 +36,8 @@ from typing import Any
 
 import numpy as np
 
-from geograph_cli.errors import UsageError
-from geograph_cli.files import apply_umask
+from geograph_cli.errors import RunError, UsageError
+from geograph_cli.files import apply_umask, remove_stale_staging, write_failure
 from geograph_cli.mapping.detect import DetectChunk, DetectionTable, MapImages
 from geograph_cli.mapping.options import MapOptions
 
@@ -78,6 +85,14 @@ def partial_dir(out: Path) -> Path:
     return out.with_name(out.name + PARTIAL_SUFFIX)
 
 
+def holds_interrupted_run(partial: Path) -> bool:
+    """Whether OUT.partial/ holds a run --resume can continue: a manifest (its own, or a
+    torchrun run's per rank). A folder without one stopped before anything was kept."""
+    partial = Path(partial)
+    return (partial / MANIFEST_NAME).is_file() or any(
+        (rank / MANIFEST_NAME).is_file() for rank in partial.glob("rank-*"))
+
+
 class PartialStore:
     """OUT.partial/: a manifest, detection chunks and scene chunks, each written atomically.
 
@@ -102,7 +117,10 @@ class PartialStore:
             import fcntl
         except ImportError:  # pragma: no cover - not POSIX: no lock
             return
-        self.root.mkdir(parents=True, exist_ok=True)
+        try:
+            self.root.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise RunError(write_failure(self.root, exc)) from exc
         path = self.root / LOCK_NAME
         key = str(self.root.resolve())
         held = _HELD_LOCKS.get(key)
@@ -116,7 +134,10 @@ class PartialStore:
             os.close(held)
             del _HELD_LOCKS[key]
         while True:
-            fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            try:
+                fd = os.open(path, os.O_RDWR | os.O_CREAT, 0o666)
+            except OSError as exc:
+                raise RunError(write_failure(path, exc)) from exc
             try:
                 fcntl.flock(fd, fcntl.LOCK_EX | fcntl.LOCK_NB)
             except OSError:
@@ -132,9 +153,15 @@ class PartialStore:
                 break
             os.close(fd)
         os.ftruncate(fd, 0)
-        os.write(fd, f"{os.getpid()}\n".encode())
+        with contextlib.suppress(OSError):  # the pid is only for the message of a refusal
+            os.write(fd, f"{os.getpid()}\n".encode())
         self._lock_fd = fd
         _HELD_LOCKS[key] = fd
+        if self.root.name.endswith(PARTIAL_SUFFIX):
+            # No other run writes OUT while we hold its lock: what is staged beside OUT is
+            # a killed run's (older names without a pid included).
+            remove_stale_staging(self.root.with_name(self.root.name[:-len(PARTIAL_SUFFIX)]),
+                                 legacy=True)
 
     def lock(self) -> None:
         """Hold the store's lock without opening it (a torchrun run's rank 0 holds
@@ -158,7 +185,8 @@ class PartialStore:
         """
         path = self.root / MANIFEST_NAME
         if resume and not path.is_file():
-            raise UsageError(f"--resume: {self.root} holds no interrupted run")
+            raise UsageError(f"--resume: {self.root} holds no interrupted run (it stopped "
+                             "before anything was kept): run again without --resume")
         self._lock()
         if resume:
             try:
@@ -181,26 +209,46 @@ class PartialStore:
             self.det_dir.mkdir(exist_ok=True)
             self.scene_dir.mkdir(exist_ok=True)
             return
-        for entry in self.root.iterdir():  # everything but the lock we hold
-            if entry.name == LOCK_NAME:
-                continue
-            if entry.is_dir() and not entry.is_symlink():
-                shutil.rmtree(entry)
-            else:
-                entry.unlink()
-        self.det_dir.mkdir()
-        self.scene_dir.mkdir()
-        self.manifest = {**manifest, "chunks": {"detections": [], "scenes": [], "next": 0}}
-        _atomic_json(path, self.manifest)
+        try:
+            for entry in self.root.iterdir():  # everything but the lock we hold
+                if entry.name == LOCK_NAME:
+                    continue
+                if entry.is_dir() and not entry.is_symlink():
+                    shutil.rmtree(entry)
+                else:
+                    entry.unlink()
+            self.det_dir.mkdir()
+            self.scene_dir.mkdir()
+            self.manifest = {**manifest, "chunks": {"detections": [], "scenes": [], "next": 0}}
+            _atomic_json(path, self.manifest)
+        except OSError as exc:
+            failed = exc.filename or path
+            self.remove()  # nothing is kept yet: no store that --resume would take for one
+            raise RunError(f"{write_failure(failed, exc)}; nothing was kept: run again "
+                           "once it can be written") from exc
 
     def _add_chunk(self, kind: str, folder: Path, arrays: dict[str, np.ndarray]) -> None:
         """Write a chunk under a name never used before, then list it in the manifest."""
         chunks = self.manifest["chunks"]
         name = f"{chunks['next']:05d}-{uuid.uuid4().hex[:8]}.npz"
         chunks["next"] += 1
-        _atomic_npz(folder / name, arrays)
+        try:
+            _atomic_npz(folder / name, arrays)
+        except OSError as exc:
+            raise self._write_error(folder / name, exc) from exc
         chunks[kind].append(name)
-        _atomic_json(self.root / MANIFEST_NAME, self.manifest)
+        self._save_manifest()
+
+    def _save_manifest(self) -> None:
+        """The manifest rewritten; on failure the one on disk is still whole (atomic)."""
+        try:
+            _atomic_json(self.root / MANIFEST_NAME, self.manifest)
+        except OSError as exc:
+            raise self._write_error(self.root / MANIFEST_NAME, exc) from exc
+
+    def _write_error(self, path: Path, exc: OSError) -> RunError:
+        return RunError(f"{write_failure(path, exc)}; what was done is kept in {self.root}: "
+                        "continue with --resume once it can be written")
 
     def _listed(self, kind: str, folder: Path) -> list[Path]:
         if not self.manifest:  # a store looked at without open(): read what is on disk
@@ -214,7 +262,7 @@ class PartialStore:
 
     def _drop(self, kind: str, path: Path, exc: BaseException, redo: str) -> None:
         self.manifest["chunks"][kind].remove(path.name)
-        _atomic_json(self.root / MANIFEST_NAME, self.manifest)
+        self._save_manifest()
         self.dropped.append(f"{path}: damaged partial result ({type(exc).__name__}): {redo}")
 
     def take_dropped(self) -> list[str]:
@@ -318,7 +366,8 @@ def run_manifest(model_path: Path, images: MapImages, scenes: Sequence[Sequence[
             size, mtime = st.st_size, st.st_mtime_ns
         except OSError:
             size = mtime = -1
-        digest.update(f"{i}\0{p}\0{size}\0{mtime}\n".encode())
+        # surrogateescape: a file name that is not UTF-8 hashes as its own bytes
+        digest.update(f"{i}\0{p}\0{size}\0{mtime}\n".encode("utf-8", "surrogateescape"))
     scene_digest = hashlib.sha1(json.dumps([list(s) for s in scenes]).encode())
     return {"format": PARTIAL_FORMAT, "model": str(Path(model_path).resolve()),
             "model_bytes": stat.st_size, "model_mtime_ns": stat.st_mtime_ns,

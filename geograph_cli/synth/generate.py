@@ -1,13 +1,12 @@
 """Generate a synthetic city on disk: images, annotations, splits, truth and parameters.
 
-The output is built in a sibling folder `OUT.tmp-XXXX` and renamed into place at the end,
-so an interrupted or failed run leaves OUT as it was.
+The output is built in a hidden sibling staging folder (files.make_staging_dir) and renamed
+into place at the end, so an interrupted or failed run leaves OUT as it was; a write that
+fails (the disk full) is a RunError naming the file, with nothing left behind.
 """
 
 from __future__ import annotations
 
-import shutil
-import tempfile
 import time
 from collections.abc import Callable
 from dataclasses import dataclass
@@ -17,7 +16,14 @@ import cv2
 
 from geograph_cli import __version__
 from geograph_cli.errors import RunError, UsageError
-from geograph_cli.files import apply_umask, swap_folder_into_place
+from geograph_cli.files import (
+    apply_umask,
+    backup_prefix,
+    make_staging_dir,
+    release_staging,
+    swap_folder_into_place,
+    write_failure,
+)
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.synth.city import City, build_city
 from geograph_cli.synth.config import PANORAMA, SynthConfig
@@ -60,18 +66,31 @@ def generate_city(config: SynthConfig, out_dir: Path | str,
     started = time.perf_counter()
     out_dir = Path(out_dir)
     _check_output(out_dir, overwrite)
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f"{out_dir.name}.tmp-", dir=out_dir.parent))
+    try:
+        out_dir.parent.mkdir(parents=True, exist_ok=True)
+        tmp = make_staging_dir(out_dir)
+    except OSError as exc:
+        raise RunError(write_failure(out_dir, exc)) from exc
     try:
         apply_umask(tmp, directory=True)  # mkdtemp's 0700 -> what mkdir() would give
-        counts = _write_all(config, tmp, progress)
+        try:
+            counts = _write_all(config, tmp, progress)
+        except OSError as exc:
+            raise RunError(write_failure(_in_out(exc, tmp, out_dir), exc)) from exc
         _move_into_place(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
+    finally:
+        release_staging(tmp)
     images, objects, annotations, split_images = counts
     return SynthSummary(out_dir, config.kind, images, objects, annotations,
                         time.perf_counter() - started, split_images)
+
+
+def _in_out(exc: OSError, tmp: Path, out_dir: Path) -> Path:
+    """The file a failed write was for, as it would have been named inside out_dir."""
+    try:
+        return out_dir / Path(str(exc.filename)).relative_to(tmp)
+    except ValueError:
+        return out_dir
 
 
 def _check_output(out_dir: Path, overwrite: bool) -> None:
@@ -85,9 +104,9 @@ def _move_into_place(tmp: Path, out_dir: Path) -> None:
     """Replace out_dir by tmp; the old folder is removed only once the new one is in place
     (files.swap_folder_into_place); RunError if a rename fails."""
     try:
-        swap_folder_into_place(tmp, out_dir, f"{out_dir.name}.old-")
+        swap_folder_into_place(tmp, out_dir, backup_prefix(out_dir))
     except OSError as exc:
-        raise RunError(f"cannot move the generated city into {out_dir}: {exc}") from exc
+        raise RunError(write_failure(out_dir, exc)) from exc
 
 
 def _box_records(anns: list[ViewAnnotation], frame: LocalFrame) -> list[BoxRecord]:

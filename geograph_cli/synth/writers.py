@@ -15,6 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from geograph_cli.files import spreadsheet_text
 from geograph_cli.synth.city import RESERVED_NO_INSTANCE_KEY
 
 
@@ -89,11 +90,12 @@ def write_json(path: Path, data: Any) -> None:
 
 
 def write_csv(path: Path, header: list[str], rows: list[list[Any]]) -> None:
-    """A CSV with a header; floats written with enough digits for lat/lon (8 decimals)."""
+    """A CSV with a header; floats written with enough digits for lat/lon (8 decimals);
+    text that a spreadsheet would run as a formula quoted (files.spreadsheet_text)."""
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w", newline="", encoding="utf-8") as f:
         writer = csv.writer(f, lineterminator="\n")
-        writer.writerow(header)
+        writer.writerow([spreadsheet_text(h) for h in header])
         for row in rows:
-            writer.writerow([f"{v:.8f}" if isinstance(v, float) and math.isfinite(v) else v
-                             for v in row])
+            writer.writerow([f"{v:.8f}" if isinstance(v, float) and math.isfinite(v)
+                             else spreadsheet_text(v) for v in row])

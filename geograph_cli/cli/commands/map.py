@@ -22,7 +22,7 @@ from geograph_cli.cli.options import (
 from geograph_cli.cli.progress import Stages
 from geograph_cli.cli.tables import map_summary_table, print_table, rank_summary_table
 from geograph_cli.cli.validate import existing_path, fraction, positive
-from geograph_cli.errors import UsageError
+from geograph_cli.errors import RunError, UsageError
 
 MAX_REPEATED_WARNINGS = 20
 
@@ -104,7 +104,7 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
 def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -> None:
     """Existing outputs without --overwrite, or partial results without --resume: exit 2."""
     from geograph_cli.export.vector import layer_paths
-    from geograph_cli.mapping.store import partial_dir
+    from geograph_cli.mapping.store import holds_interrupted_run, partial_dir
 
     names = ["objects", "detections", "cameras", "rays"]
     for target in sorted(set(layer_paths(out, names, all_layers).values())):
@@ -115,7 +115,9 @@ def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -
     partial = partial_dir(out)
     if resume and not partial.is_dir():
         raise UsageError(f"--resume: {partial} does not exist (nothing to resume)")
-    if partial.exists() and not resume and not overwrite:
+    # A folder without a manifest stopped before anything was kept: a fresh run takes it
+    # over (the store empties it under its lock), and --resume says there is nothing.
+    if holds_interrupted_run(partial) and not resume and not overwrite:
         raise UsageError(f"{partial} holds an interrupted run: --resume to continue it, "
                          "--overwrite to start over")
 
@@ -325,6 +327,17 @@ def map_command(
         stages.close()
         warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
         raise typer.Exit(130) from None
+    except RunError as exc:
+        from geograph_cli.files import WRITE_FAILED
+        from geograph_cli.mapping.store import holds_interrupted_run
+
+        # The map itself could not be written (the disk full): the detections and scenes
+        # are kept, so the run need not start over.
+        if WRITE_FAILED in str(exc) and "--resume" not in str(exc) \
+                and holds_interrupted_run(partial_dir(out)):
+            raise RunError(f"{exc}; what was done is kept in {partial_dir(out)}: continue "
+                           "with --resume once it can be written") from exc
+        raise
     finally:
         stages.close()
     warnings.close()
