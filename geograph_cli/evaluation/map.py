@@ -179,7 +179,7 @@ def read_map_objects(path: Path, layer: str = "objects", score_column: str = "sc
     if suffix not in (*SUFFIXES, ".json"):
         raise DataError(f"unsupported map format {path.suffix or '(none)'} (use "
                         f"{', '.join(SUFFIXES)})", path=path)
-    if suffix in (".csv", ".kml", ".fgb"):  # the formats our writer shapes on its own
+    if suffix in (".csv", ".kml", ".fgb", ".geojson"):  # the formats our writer shapes
         frame = read_layer(path)
     else:
         try:
