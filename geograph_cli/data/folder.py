@@ -278,12 +278,14 @@ def _image_id(image: Path, src: Path) -> str:
 
 
 def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None,
-                limits: ReadLimits | None = None) -> DatasetRecords:
+                limits: ReadLimits | None = None,
+                images: list[Path] | None = None) -> DatasetRecords:
     """Poses of every JPEG / PNG under src (recursive), from a sidecar CSV or image metadata.
 
     strict: raise the DataError of the first bad item (image or CSV row) instead of skipping
     it; by default bad items land in ``skipped`` with their reason and reading goes on.
-    limits: the pixel cap and whether symlinks may lead outside src (ReadLimits).
+    limits: the pixel cap and whether symlinks may lead outside src (ReadLimits); images:
+    the photos to read (files under src) instead of every one found below src.
     Returns DatasetRecords with cameras (image_id = path relative to src without suffix) and
     notes (one line per kind of remark, with counts). Reads headers only.
     """
@@ -292,7 +294,7 @@ def read_folder(src: Path, strict: bool = False, sidecar: Path | None = None,
     if not src.is_dir():
         raise DataError("not a folder", src, "not a folder")
     records = DatasetRecords()
-    images = find_images(src)
+    images = find_images(src) if images is None else sorted(images)
     if not images:
         raise DataError("no JPEG or PNG images in this folder or below it", src, "no images")
     sidecar_path = Path(sidecar) if sidecar is not None else find_sidecar(src, records.notes)
