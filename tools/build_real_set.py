@@ -58,8 +58,9 @@ def load_boxes(root: Path) -> dict[str, list[dict[str, str]]]:
     return boxes
 
 
-def build(root: Path) -> dict[str, dict]:
-    """One COCO-with-poses document per split."""
+def build(root: Path, boxed_scenes_only: bool = False) -> dict[str, dict]:
+    """One COCO-with-poses document per split (boxed_scenes_only: leave out the scenes
+    none of whose images has a box yet, for a set still being labelled)."""
     split_of = {r["place"]: r["split"] for r in read_csv(root / "splits.csv")}
     boxes = load_boxes(root)
     docs: dict[str, dict] = {
@@ -70,8 +71,12 @@ def build(root: Path) -> dict[str, dict]:
     scenes: dict[tuple[str, str], list[int]] = defaultdict(list)
     image_id = annotation_id = 0
     listed: set[str] = set()
+    boxed = {r["scene"] for source in (root / "sources").glob("*.csv")
+             for r in read_csv(source) if r["image"] in boxes}
     for source in sorted((root / "sources").glob("*.csv")):
         for row in read_csv(source):
+            if boxed_scenes_only and row["scene"] not in boxed:
+                continue
             split = split_of[row["place"]]
             doc = docs[split]
             image_id += 1
@@ -109,10 +114,12 @@ def build(root: Path) -> dict[str, dict]:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--root", type=Path, default=ROOT)
+    ap.add_argument("--boxed-scenes-only", action="store_true",
+                    help="leave out scenes with no box yet (a set still being labelled)")
     args = ap.parse_args()
     out = args.root / "annotations"
     out.mkdir(exist_ok=True)
-    for split, doc in build(args.root).items():
+    for split, doc in build(args.root, args.boxed_scenes_only).items():
         path = out / f"instances_{split}.json"
         path.write_text(json.dumps(doc, indent=1) + "\n", encoding="utf-8")
         counts = defaultdict(int)

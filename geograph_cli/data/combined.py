@@ -1,4 +1,5 @@
-"""Several prepared datasets read as one, for training on (say) real photos and a synthetic city.
+"""Several prepared datasets read as one, for training on (say) real photos and a synthetic city;
+a dataset narrowed to some of its classes.
 
 Image and scene ids of dataset k get the prefix ``k:`` (two datasets may both hold an
 ``img0``), image paths become absolute (the datasets live in different folders), and the
@@ -36,3 +37,13 @@ def combine_datasets(datasets: Sequence[PreparedDataset]) -> PreparedDataset:
     meta = {"combined_from": ", ".join(str(d.root) for d in datasets)}
     return PreparedDataset(root=datasets[0].root, cameras=cameras, annotations=annotations,
                            scenes=scenes, classes=classes, meta=meta)
+
+
+def keep_classes(dataset: PreparedDataset, classes: Sequence[str]) -> PreparedDataset:
+    """The dataset with only the annotations of ``classes`` (objects of the other classes
+    become background to a model trained on it)."""
+    wanted = set(classes)
+    annotations = {i: [a for a in anns if a.class_name in wanted]
+                   for i, anns in dataset.annotations.items()}
+    return replace(dataset, annotations=annotations,
+                   classes=[c for c in dataset.classes if c in wanted])

@@ -123,6 +123,12 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
         elif cfg.stage == "detector":
             task = DetectorTask(det_cfg, classes, job.weights)
+            if job.init_detector is not None:
+                source = resolve_checkpoint(job.init_detector)
+                shared = task.init_detector(load_checkpoint(source), str(source))
+                fresh = [c for c in classes if c not in shared]
+                note(f"detector initialised from {source}"
+                     + (f" (new classes, from scratch: {', '.join(fresh)})" if fresh else ""))
         else:
             if cfg.stage == ASSOCIATION_STAGE and job.init_detector is None:
                 raise RunError("stage 'association' trains on a frozen detector: give "

@@ -35,6 +35,7 @@ from geograph_cli.model.geograph import (
     recluster_scene,
     scene_views,
 )
+from geograph_cli.model.transfer import transferred_detector_state
 from geograph_cli.training.calibration import PlattFit, calibrated_config, fit_scene_edges
 
 log = logging.getLogger(__name__)
@@ -90,6 +91,14 @@ class DetectorTask(_Task):
         if load_weights:
             load_backbone_weights(self._model, config, weights)
         self._loss = _DetectorLossModule(self._model, config)
+
+    def init_detector(self, ckpt: Checkpoint, source: str) -> list[str]:
+        """Start from a trained detector (a detector or GeoGraph run): every layer, and the
+        class head's rows of the classes both know (model.transfer); returns those."""
+        state, shared = transferred_detector_state(ckpt, source, self.config, self.classes,
+                                                   self._model.state_dict())
+        self._model.load_state_dict(state)
+        return shared
 
     def validate(self, batches: Iterator[SceneBatch], device: torch.device) -> dict[str, float]:
         decoder = DetectionDecoder(self.config)

@@ -53,11 +53,27 @@ def detector_config(preset: str, classes: list[str], image_size: str | None,
     return replace(cfg, **changes)
 
 
+def parse_class_list(text: str, known: list[str]) -> list[str]:
+    """--classes a,b -> ['a', 'b'] (sorted, as prepare orders classes); UsageError naming
+    a class the data does not have."""
+    names = sorted({n.strip() for n in text.split(",") if n.strip()})
+    if not names:
+        raise UsageError("--classes needs at least one class name")
+    unknown = [n for n in names if n not in known]
+    if unknown:
+        raise UsageError(f"--classes: {', '.join(unknown)} not in the data's classes "
+                         f"({', '.join(known) or 'none'})")
+    return names
+
+
 def train(
     data: list[Path] = typer.Option(..., "--data",
                                     help="Prepared folder (geograph prepare); repeat it to "
                                          "train on several together (e.g. your photos and "
                                          "a synthetic city)."),
+    only_classes: str = typer.Option(None, "--classes", metavar="NAME[,NAME...]",
+                                     help="Train only these of the data's classes (the rest "
+                                          "are background), e.g. --classes tree."),
     out: Path = typer.Option(None, "--out", "-o",
                              help="Run folder for checkpoints and logs (default: runs/train, "
                                   "runs/train2, ... under $GEOGRAPH_RUNS or the working "
@@ -113,7 +129,7 @@ def train(
 ) -> None:
     """Train on a prepared dataset's train split, validating on val after every epoch."""
     from geograph_cli.cli.progress import loss_bar
-    from geograph_cli.data.combined import combine_datasets
+    from geograph_cli.data.combined import combine_datasets, keep_classes
     from geograph_cli.data.index import PreparedDataset
     from geograph_cli.model.checkpoint import LAST_NAME
     from geograph_cli.model.geograph import GeoGraphConfig
@@ -151,6 +167,8 @@ def train(
     if resume and not (out / LAST_NAME).is_file():
         raise UsageError(f"--resume: {out / LAST_NAME} does not exist")
     dataset = combine_datasets([PreparedDataset.open(folder) for folder in data])
+    if only_classes is not None:
+        dataset = keep_classes(dataset, parse_class_list(only_classes, dataset.classes))
     classes = list(dataset.classes)
     if not classes:
         raise DataError("the dataset has no annotated classes to train on", path=data[0])
