@@ -41,7 +41,7 @@ from geograph_cli.files import (
 # A copy that fails with one of these failed at DATA, not at the image read.
 _OUT_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EFBIG, errno.EROFS, errno.ENAMETOOLONG)
 
-FORMATS = ("auto", "pasadena", "coco", "folder")
+FORMATS = ("auto", "pasadena", "coco", "yolo", "folder")
 
 
 def _has_images(folder: Path) -> bool:
@@ -51,7 +51,8 @@ def _has_images(folder: Path) -> bool:
 
 
 def detect_format(src: Path) -> str:
-    """'pasadena' (Annotations/*.xml), 'coco' (annotations/*.json) or 'folder' (images only).
+    """'pasadena' (Annotations/*.xml), 'coco' (annotations/*.json), 'yolo' (labels/*.txt and
+    classes.txt or data.yaml) or 'folder' (images only).
 
     Raises DataError "unknown layout" naming src otherwise.
     """
@@ -62,15 +63,20 @@ def detect_format(src: Path) -> str:
         return "pasadena"
     if any((src / "annotations").glob("*.json")):
         return "coco"
+    from geograph_cli.data.yolo import looks_like_yolo
+
+    if looks_like_yolo(src):
+        return "yolo"
     if _has_images(src) or _has_images(src / "images") or _has_images(src / "Images"):
         return "folder"
     raise DataError("unknown layout: expected Annotations/*.xml (Pasadena VOC), "
-                    "annotations/*.json (COCO) or a folder of geotagged images", path=src)
+                    "annotations/*.json (COCO), labels/*.txt with classes.txt or data.yaml "
+                    "(YOLO) or a folder of geotagged images", path=src)
 
 
 def read_source(src: Path, fmt: str, strict: bool = False,
                 limits: ReadLimits | None = None) -> DatasetRecords:
-    """Read src with the reader of fmt ('pasadena', 'coco' or 'folder')."""
+    """Read src with the reader of fmt ('pasadena', 'coco', 'yolo' or 'folder')."""
     if fmt == "pasadena":
         from geograph_cli.data.pasadena import read_pasadena
 
@@ -79,6 +85,10 @@ def read_source(src: Path, fmt: str, strict: bool = False,
         from geograph_cli.data.coco import read_coco
 
         return read_coco(src, strict=strict, limits=limits)
+    if fmt == "yolo":
+        from geograph_cli.data.yolo import read_yolo
+
+        return read_yolo(src, strict=strict, limits=limits)
     if fmt == "folder":
         from geograph_cli.data.folder import read_folder
 
@@ -282,9 +292,9 @@ def prepare_dataset(src: Path, out: Path, fmt: str = "auto", strict: bool = Fals
     recovered = recover_interrupted_swap(out)
     _check_paths(src, out, overwrite)
     fmt = detect_format(src) if fmt == "auto" else fmt
-    if fmt == "folder" and src in out.parents:
+    if fmt in ("folder", "yolo") and src in out.parents:
         # The folder reader walks src recursively: it would read DATA's own copies next time.
-        raise UsageError(f"--out {out} lies inside SRC {src}; with --format folder choose a "
+        raise UsageError(f"--out {out} lies inside SRC {src}; with --format {fmt} choose a "
                          "folder outside it")
     progress.begin("read")
     records = read_source(src, fmt, strict=strict, limits=limits)
