@@ -91,5 +91,36 @@ def load_checkpoint(path: Path) -> Checkpoint:
     if raw.get("format") != CHECKPOINT_FORMAT:
         raise RunError(f"{path}: checkpoint format {raw.get('format')} is not supported "
                        f"(this geograph {__version__} reads format {CHECKPOINT_FORMAT})")
+    bad = first_non_finite(raw["model_state"], "")
+    if bad is None and raw.get("optimizer_state") is not None:
+        bad = first_non_finite(raw["optimizer_state"], "optimizer_state")
+    if bad is not None:
+        raise RunError(f"{path}: tensor {bad} holds NaN or infinite values (the weights of a "
+                       "diverged or damaged run); train again or use an earlier checkpoint")
     known = set(Checkpoint.__dataclass_fields__)
     return Checkpoint(**{k: v for k, v in raw.items() if k in known})
+
+
+def first_non_finite(value: Any, name: str, depth: int = 0) -> str | None:
+    """The dotted name of the first floating tensor under value (a tensor, or dicts and
+    lists of them, as a state dict or an optimiser state holds) with a NaN or infinite
+    entry; None when all are finite. A NaN weight loads without complaint and only shows
+    late as a NaN position, or as a map whose every object vanished."""
+    if isinstance(value, torch.Tensor):
+        if (value.is_floating_point() or value.is_complex()) and value.numel() \
+                and not bool(torch.isfinite(value).all()):
+            return name
+        return None
+    if depth > 8:  # deeper than any state dict nests
+        return None
+    if isinstance(value, dict):
+        items: Any = value.items()
+    elif isinstance(value, (list, tuple)):
+        items = enumerate(value)
+    else:
+        return None
+    for key, item in items:
+        found = first_non_finite(item, f"{name}.{key}" if name else str(key), depth + 1)
+        if found is not None:
+            return found
+    return None

@@ -18,6 +18,7 @@ import torch
 
 from ..errors import DataError
 from .backbone import EfficientNet
+from .checkpoint import first_non_finite
 
 log = logging.getLogger(__name__)
 
@@ -76,6 +77,9 @@ def read_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
             data = data[key]
     if not isinstance(data, dict) or not all(isinstance(v, torch.Tensor) for v in data.values()):
         raise DataError("not a state dict of tensors", path)
+    bad = first_non_finite(data, "")
+    if bad is not None:
+        raise DataError(f"tensor {bad} holds NaN or infinite values", path)
     return {k.removeprefix("module."): v for k, v in data.items()}
 
 
