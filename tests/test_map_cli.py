@@ -174,10 +174,6 @@ def test_class_filter_and_limit(cli, city, tmp_path) -> None:
 
 def test_incompatible_checkpoints_stop_before_any_work(cli, city, tmp_path) -> None:
     out = tmp_path / "m.gpkg"
-    model = tiny_model()
-    detector_only = save_tiny_checkpoint(tmp_path / "det.pt", model, ["tree"], kind="detector")
-    res = cli("map", city, "--model", detector_only, "--out", out)
-    assert res.code == 1 and "det.pt" in res.stderr and "--stage all" in res.stderr
     junk = tmp_path / "junk.pt"
     junk.write_bytes(b"nothing")
     res = cli("map", city, "--model", junk, "--out", out)

@@ -20,7 +20,13 @@ import torch
 
 from geograph_cli.clustering.scene import cluster_detections
 from geograph_cli.geometry import LocalFrame
-from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_batch
+from geograph_cli.mapping.detect import (
+    DetectionTable,
+    DetectorOnlyModel,
+    MapImages,
+    cached_scene_batch,
+    is_detector_only,
+)
 from geograph_cli.mapping.global_association import CameraSet, WindowOptions, associate_map
 from geograph_cli.mapping.options import MapOptions
 from geograph_cli.mapping.store import PartialStore
@@ -32,10 +38,12 @@ EdgeScorer = Callable[[list[np.ndarray]], list[np.ndarray]]
 
 
 class ModelEdgeScorer:
-    """The GNN's edge probabilities for scenes of cached detections."""
+    """The GNN's edge probabilities for scenes of cached detections. A detector-only
+    model (mapping.detect.DetectorOnlyModel) has none: its runs score pairs by geometry
+    (MapOptions.for_detector_only), and calling this for one is a ValueError."""
 
-    def __init__(self, model: GeoGraphModel, images: MapImages, table: DetectionTable,
-                 frame: LocalFrame) -> None:
+    def __init__(self, model: GeoGraphModel | DetectorOnlyModel, images: MapImages,
+                 table: DetectionTable, frame: LocalFrame) -> None:
         self.model = model
         self.images = images
         self.table = table
@@ -46,6 +54,9 @@ class ModelEdgeScorer:
     def __call__(self, scenes: list[np.ndarray]) -> list[np.ndarray]:
         if not scenes:
             return []
+        if is_detector_only(self.model):
+            raise ValueError("a detector-only model has no GNN: score its pairs with "
+                             "edges 'geometry' (MapOptions.for_detector_only)")
         # One batch view per (scene, image) pair that has detections in the scene.
         view_image, view_scene, node_view = [], [], []
         for s, dets in enumerate(scenes):

@@ -8,13 +8,14 @@ OpenVINO, model.backends) on batches, keeping per detection its boxes in model-i
 original pixels (xyxy), score, label and the node feature at its anchor cell (float16)
 in a ``DetectionTable``, yielded in chunks so they can be stored as they come.
 ``cached_scene_batch`` rebuilds the camera part of a SceneBatch from the table's images
-for the later stages.
+for the later stages. ``mapping_model`` takes a detector-only run's network into the
+shape the stages read (``DetectorOnlyModel``: no GNN, no geo net).
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator, Sequence
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any
 
@@ -29,9 +30,11 @@ from geograph_cli.errors import DataError
 from geograph_cli.geometry import LocalFrame
 from geograph_cli.model.backends import DetectorBackend, TorchBackend
 from geograph_cli.model.batch import SceneBatch
-from geograph_cli.model.detector import DetectionDecoder
-from geograph_cli.model.geograph import GeoGraphModel
+from geograph_cli.model.checkpoint import DETECTOR_KIND
+from geograph_cli.model.detector import DetectionDecoder, DetectorOutput, EfficientDetNet
+from geograph_cli.model.geograph import GeoGraphConfig, GeoGraphModel
 from geograph_cli.model.graph import flatten_pyramid, gather_node_features
+from geograph_cli.model.loading import LoadedModel
 
 
 @dataclass
@@ -185,12 +188,46 @@ class DetectionTable:
         return cls(*(np.asarray(arrays[prefix + k]) for k in cls.columns()))
 
 
+class DetectorOnlyModel(torch.nn.Module):
+    """A detector-only run's network as the map stages read a GeoGraph model: ``detector``
+    and ``config`` (a GeoGraphConfig around its DetectorConfig, whose flat-ground settings
+    the places use). ``gnn`` and ``geonet`` are None: pairs are scored by geometry
+    (MapOptions.for_detector_only) and places are the flat-ground projections."""
+
+    gnn: None = None
+    geonet: None = None
+
+    def __init__(self, detector: EfficientDetNet) -> None:
+        super().__init__()
+        self.detector = detector
+        self.config = GeoGraphConfig(detector=detector.config)
+
+    def forward(self, images: torch.Tensor) -> DetectorOutput:
+        """Detection only: (V, 3, H, W) -> DetectorOutput."""
+        return self.detector(images)
+
+
+def is_detector_only(model: Any) -> bool:
+    """Whether model has no GNN and no geo net (a DetectorOnlyModel)."""
+    return isinstance(model, DetectorOnlyModel)
+
+
+def mapping_model(loaded: LoadedModel) -> LoadedModel:
+    """The model a map runs with: a GeoGraph run as it is; a detector-only run's network
+    wrapped in a DetectorOnlyModel (eval mode, kind still 'detector'), whose options
+    MapOptions.for_detector_only then sets."""
+    if loaded.kind != DETECTOR_KIND:
+        return loaded
+    net = DetectorOnlyModel(loaded.model).eval()
+    return replace(loaded, model=net, config=net.config)
+
+
 class BatchDetector:
     """The detector network run by a backend (model.backends; default: torch, BN-folded)
     + decoding + anchor-cell features."""
 
-    def __init__(self, model: GeoGraphModel, score_thr: float, nms_iou: float,
-                 keep_labels: Sequence[int] | None = None,
+    def __init__(self, model: GeoGraphModel | DetectorOnlyModel, score_thr: float,
+                 nms_iou: float, keep_labels: Sequence[int] | None = None,
                  backend: DetectorBackend | None = None) -> None:
         self.config = model.config.detector
         self.device = next(model.parameters()).device

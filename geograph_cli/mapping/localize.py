@@ -2,7 +2,9 @@
 
 ``localise_detections`` projects each box's bottom centre to flat ground at the camera
 height and refines it with the geo net -> DetectionPlaces: per detection (N,) the refined
-(east, north) metres, the camera's (east, north) and the absolute bearing in degrees.
+(east, north) metres, the camera's (east, north) and the absolute bearing in degrees. A
+detector-only run (mapping.detect.DetectorOnlyModel) has no geo net: its places are the
+flat-ground projections, which triangulation and refinement then correct.
 """
 
 from __future__ import annotations
@@ -13,7 +15,13 @@ import numpy as np
 import torch
 
 from geograph_cli.geometry import LocalFrame
-from geograph_cli.mapping.detect import DetectionTable, MapImages, cached_scene_batch
+from geograph_cli.mapping.detect import (
+    DetectionTable,
+    DetectorOnlyModel,
+    MapImages,
+    cached_scene_batch,
+    is_detector_only,
+)
 from geograph_cli.model.geograph import GeoGraphModel, node_geometry
 from geograph_cli.model.geonet import refine_positions
 
@@ -52,10 +60,13 @@ def turned(vectors: np.ndarray, turn_deg: np.ndarray | float) -> np.ndarray:
 
 
 @torch.inference_mode()
-def localise_detections(model: GeoGraphModel, images: MapImages, table: DetectionTable,
-                        frame: LocalFrame, chunk: int = 65536) -> DetectionPlaces:
-    """Flat-ground projection + geo-net refinement of every detection, in chunks."""
+def localise_detections(model: GeoGraphModel | DetectorOnlyModel, images: MapImages,
+                        table: DetectionTable, frame: LocalFrame, chunk: int = 65536
+                        ) -> DetectionPlaces:
+    """Flat-ground projection + geo-net refinement of every detection, in chunks (the
+    projection alone for a detector-only model)."""
     device = next(model.parameters()).device
+    flat_only = is_detector_only(model)
     pos, cam, bearing = [], [], []
     for start in range(0, len(table), chunk):
         rows = slice(start, start + chunk)
@@ -64,8 +75,11 @@ def localise_detections(model: GeoGraphModel, images: MapImages, table: Detectio
         view = torch.as_tensor(local.reshape(-1), device=device)
         geometry = node_geometry(model, batch, view,
                                  torch.as_tensor(table.boxes_model[rows], device=device))
-        refined = refine_positions(model.geonet, geometry.cam_local, geometry.ground,
-                                   geometry.boxes_norm, model.config.metric_scale_m)
+        if flat_only:
+            refined = geometry.cam_local + torch.stack(geometry.ground[:2], dim=1)
+        else:
+            refined = refine_positions(model.geonet, geometry.cam_local, geometry.ground,
+                                       geometry.boxes_norm, model.config.metric_scale_m)
         pos.append(refined.double().cpu().numpy())
         cam.append(geometry.cam_local.double().cpu().numpy())
         bearing.append(geometry.ground[2].double().cpu().numpy())

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any
 
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
+from geograph_cli.errors import UsageError
 from geograph_cli.mapping.merge import JOIN_RADIUS_M
 from geograph_cli.model.geograph import GeoGraphConfig
 
@@ -28,6 +29,10 @@ WINDOW_EDGE_THRESHOLD = 0.25
 # Association rounds of a windows map, one process or torchrun (the second scores
 # geometry on the cameras refined after the first).
 DEFAULT_ASSOCIATION_ROUNDS = 2
+
+
+# What a map made with a detector-only run says of itself (one note on stderr).
+DETECTOR_ONLY_NOTE = "a detector-only run: objects associated by geometry alone (no GNN)"
 
 
 # The GPS sigma (m per axis) where it is neither given nor read from drives.
@@ -147,6 +152,20 @@ class MapOptions:
         return replace(
             self, edge_thr=default_thr if self.edge_thr is None else self.edge_thr,
             cluster=config.cluster if self.cluster is None else self.cluster)
+
+    def for_detector_only(self, model: Path) -> tuple[MapOptions, str]:
+        """These options for a detector-only run (no GNN, no geo net) and the note that
+        says so. Pairs are scored by geometry: 'mean' and 'max' (the GNN's scores with
+        geometry's) come to geometry alone without a GNN, so they fall back to it, said in
+        the note; 'gnn' asks for the very scores the run lacks: UsageError naming model."""
+        if self.edges == "gnn":
+            raise UsageError(f"--edges gnn: {model} is a detector-only run (no GNN to score "
+                             "pairs): use --edges geometry, or a run trained end to end "
+                             "(geograph train --stage all)")
+        taken = "" if self.edges == "geometry" else f"; --edges {self.edges} taken as geometry"
+        return (replace(self, edges="geometry"),
+                f"{DETECTOR_ONLY_NOTE}, placed from flat-ground ranges and triangulation "
+                f"(no geo net){taken}")
 
     def one_round_reason(self) -> str | None:
         """Why only one association round can run (the setting, in words), or None: the

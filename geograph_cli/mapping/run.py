@@ -483,9 +483,11 @@ class MapSetup:
 
 def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress,
               dev: Any, threads: int | None = None) -> MapSetup:
-    """Load the model on dev (checked before any work: RunError) and read the input's
+    """Load the model on dev (checked before any work: RunError; a detector-only run is
+    taken by mapping.detect.mapping_model, geometry edges) and read the input's
     poses (headers and metadata only, no pixels); an unknown --class is a UsageError, no
     usable image a DataError. threads: CPU threads for the model (None: every core)."""
+    from geograph_cli.mapping.detect import is_detector_only, mapping_model
     from geograph_cli.mapping.input import (
         class_mismatch,
         read_map_input,
@@ -493,14 +495,14 @@ def setup_map(src: Path, model: Path, options: MapOptions, progress: MapProgress
         skip_reason,
     )
     from geograph_cli.model.backends import resolve_backend
-    from geograph_cli.model.checkpoint import GEOGRAPH_KIND
     from geograph_cli.model.loading import load_model
     from geograph_cli.runtime import set_cpu_threads
 
-    # Checkpoint problems stop here, before any work.
-    loaded = load_model(model, dev, require=GEOGRAPH_KIND,
-                        refusal="a {kind!r}-only checkpoint; map needs a model trained end "
-                                "to end (geograph train --stage all)")
+    # Checkpoint problems stop here, before any work. A detector-only run maps by geometry.
+    loaded = mapping_model(load_model(model, dev))
+    if is_detector_only(loaded.model):
+        options, kind_note = options.for_detector_only(loaded.path)
+        progress.note(f"note: {kind_note}")
     cfg = loaded.config
     keep_labels = check_classes(options.classes, loaded.classes)
     options = options.for_model(cfg)
