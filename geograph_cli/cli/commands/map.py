@@ -127,7 +127,9 @@ def map_command(
                                help="Folder of posed JPEG/PNG images, or a prepared DATA."),
     model: Path = typer.Option(None, "--model",
                                help="Run folder (best.pt / last.pt) or a .pt (default: the "
-                                    "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt)."),
+                                    "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt). A "
+                                    "detector-only run (train --stage detector) maps by "
+                                    "geometry alone."),
     out: Path = typer.Option(Path("map.gpkg"), "--out", "-o",
                              help="Map file: .gpkg (every layer), or .geojson, .fgb, .csv or "
                                   ".kml (objects; --all-layers: a file per layer)."),
@@ -202,7 +204,8 @@ def map_command(
     edges: EdgeSource = typer.Option(
         "mean", "--edges",
         help="Pair scores from gnn (the model), geometry (per-view positions alone), or "
-             "their mean (default) or max."),
+             "their mean (default) or max. A detector-only run takes geometry for mean and "
+             "max, and refuses gnn."),
     refine: bool = typer.Option(
         True, "--refine/--no-refine",
         help="Adjust camera positions and headings jointly with the objects they see."),
