@@ -3,13 +3,18 @@
 ``read_bearings_csv``: one observation per row, lat / lon degrees, bearing degrees clockwise
 from north, optional depth (caller units) and camera key; ``read_points_csv``: true
 objects, lat / lon degrees and an optional difficult flag. Column names are matched
-case-insensitively against the aliases below; the delimiter is judged from the header.
-DataError naming the file and line for a missing column, a non-number or a lat / lon out
-of range.
+case-insensitively against the aliases below; the delimiter is judged from the header,
+and fields are read with the csv module's quoting. DataError naming the file and line for
+a missing column, a non-number, a lat / lon out of range, an absurd bearing or a negative
+depth.
 """
 
 from __future__ import annotations
 
+import csv
+import io
+import re
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -30,6 +35,11 @@ POINT_COLUMNS: dict[str, tuple[str, ...]] = {
     "lon": BEARING_COLUMNS["lon"][:4] + ("obj_lon", "obj_lng"),
     "difficult": ("difficult",),
 }
+# Bearings a file may hold: one turn either side of 0..360 (normalised to [0, 360)).
+BEARING_LIMITS_DEG = (-360.0, 720.0)
+# A depth, in any unit a caller scales to metres (--depth-scale), stays below this: a
+# million is 1,000 km in metres, 1 km in millimetres.
+MAX_DEPTH = 1e6
 _TRUE = {"1", "true", "yes", "y", "t"}
 _FALSE = {"0", "false", "no", "n", "f", ""}
 
@@ -55,12 +65,59 @@ class PointTable:
     difficult: np.ndarray
 
 
-def _split_fields(header: str) -> str | None:
-    """The delimiter of a CSV judged by its header: comma, tab, semicolon, else spaces."""
-    for delimiter in (",", "\t", ";"):
-        if delimiter in header:
+_DELIMITERS = (",", "\t", ";")
+
+
+def _parse_line(text: str, delimiter: str | None) -> list[str]:
+    """One line's fields under the csv module's quoting ("cam A, north" is one field);
+    delimiter None: runs of whitespace separate fields (the DublinTL files)."""
+    if delimiter is None:
+        text, delimiter = re.sub(r"\s+", " ", text.strip()), " "
+    return next(csv.reader([text], delimiter=delimiter), [])
+
+
+def _pick_delimiter(header: str, aliases: dict[str, tuple[str, ...]],
+                    required: tuple[str, ...]) -> str | None:
+    """The delimiter of a CSV judged by its header: the first of comma, tab and semicolon
+    under which the header names every required column (a quoted header name may hold
+    another of them), else the first that occurs, else whitespace (None)."""
+    present = [d for d in _DELIMITERS if d in header]
+    for delimiter in [*present, None]:
+        names = {h.strip().lower() for h in _parse_line(header, delimiter)}
+        if all(names & set(aliases[key]) for key in required):
             return delimiter
-    return None
+    return present[0] if present else None
+
+
+class _CsvError(Exception):
+    """A record the csv module cannot parse, at its first line."""
+
+    def __init__(self, line: int, reason: str) -> None:
+        super().__init__(reason)
+        self.line, self.reason = line, reason
+
+
+def _records(text: str, delimiter: str | None) -> Iterator[tuple[int, list[str]]]:
+    """(first line number, fields) of each record that is not a blank line. With a
+    delimiter the csv module reads the whole text, so a quoted field may hold the
+    delimiter, doubled quotes or a line break."""
+    if delimiter is None:
+        for n, line in enumerate(text.splitlines(), start=1):
+            if line.strip():
+                yield n, _parse_line(line, None)
+        return
+    reader = csv.reader(io.StringIO(text, newline=""), delimiter=delimiter)
+    while True:
+        first = reader.line_num + 1
+        try:
+            row = next(reader)
+        except StopIteration:
+            return
+        except csv.Error as exc:
+            raise _CsvError(first, str(exc)) from None
+        if not row or (len(row) == 1 and not row[0].strip()):
+            continue
+        yield first, row
 
 
 def _read_rows(path: Path, aliases: dict[str, tuple[str, ...]], required: tuple[str, ...]
@@ -70,12 +127,16 @@ def _read_rows(path: Path, aliases: dict[str, tuple[str, ...]], required: tuple[
         text = path.read_text(encoding="utf-8-sig")
     except (OSError, UnicodeDecodeError) as exc:
         raise DataError(f"cannot read: {exc}", path) from exc
-    lines = [(n, line) for n, line in enumerate(text.splitlines(), start=1) if line.strip()]
-    if not lines:
+    header = next((line for line in text.splitlines() if line.strip()), None)
+    if header is None:
         raise DataError("empty file (expected a header line)", path)
-    header_line, header = lines[0]
-    delimiter = _split_fields(header)
-    names = [h.strip().strip('"').lower() for h in header.split(delimiter)]
+    delimiter = _pick_delimiter(header, aliases, required)
+    try:
+        records = list(_records(text, delimiter))
+    except _CsvError as exc:
+        raise DataError(f"line {exc.line}: not CSV ({exc.reason})", path) from None
+    header_line, header_fields = records[0]
+    names = [h.strip().lower() for h in header_fields]
     where: dict[str, int] = {}
     for key, accepted in aliases.items():
         found = [i for i, name in enumerate(names) if name in accepted]
@@ -86,8 +147,8 @@ def _read_rows(path: Path, aliases: dict[str, tuple[str, ...]], required: tuple[
                             f"(accepted names: {', '.join(accepted)})", path)
     columns: dict[str, list[str]] = {key: [] for key in where}
     numbers = []
-    for n, line in lines[1:]:
-        fields = [f.strip().strip('"') for f in line.split(delimiter)]
+    for n, row in records[1:]:
+        fields = [f.strip() for f in row]
         if len(fields) != len(names):
             raise DataError(f"line {n}: {len(fields)} fields but the header has {len(names)}",
                             path)
@@ -125,18 +186,47 @@ def _check_lat_lon(path: Path, lat: np.ndarray, lon: np.ndarray, lines: list[int
                             f"[-{limit:g}, {limit:g}]", path)
 
 
+def _bearings(path: Path, bearing: np.ndarray, lines: list[int]) -> np.ndarray:
+    """Bearings normalised to [0, 360): one turn either way is a convention (-90 for
+    west, 370 past north), anything beyond BEARING_LIMITS_DEG a damaged value, refused
+    naming its line."""
+    low, high = BEARING_LIMITS_DEG
+    bad = np.flatnonzero((bearing < low) | (bearing > high))
+    if len(bad):
+        k = int(bad[0])
+        raise DataError(f"line {lines[k]}: bearing {bearing[k]:g} is outside {low:g}..{high:g} "
+                        "degrees", path)
+    return np.mod(bearing, 360.0)
+
+
+def _depths(path: Path, depth: np.ndarray, lines: list[int]) -> np.ndarray:
+    """Depths as given, NaN for an empty cell (no depth) and 0 kept as no depth, as the
+    triangulation reads it; a negative depth or one of MAX_DEPTH or more is refused
+    naming its line, since either would be dropped or overflow without a word."""
+    bad = np.flatnonzero((depth < 0) | (depth >= MAX_DEPTH))
+    if len(bad):
+        k = int(bad[0])
+        why = "negative" if depth[k] < 0 else f"not below {MAX_DEPTH:g}"
+        raise DataError(f"line {lines[k]}: depth {depth[k]:g} is {why}", path)
+    return depth
+
+
 def read_bearings_csv(path: Path) -> BearingTable:
     """Read ``lat,lon,bearing[,depth][,camera]`` rows (header names: BEARING_COLUMNS).
 
-    Without a camera column, observations at the same (lat, lon) share a camera.
+    Fields follow the csv module's quoting. Bearings are normalised to [0, 360) (within
+    BEARING_LIMITS_DEG; beyond, refused); a depth must be empty, 0 (none) or positive
+    below MAX_DEPTH. Without a camera column, observations at the same (lat, lon) share a
+    camera.
     """
     path = Path(path)
     columns, lines = _read_rows(path, BEARING_COLUMNS, ("lat", "lon", "bearing"))
     lat = _numbers(path, "lat", columns["lat"], lines)
     lon = _numbers(path, "lon", columns["lon"], lines)
     _check_lat_lon(path, lat, lon, lines)
-    bearing = _numbers(path, "bearing", columns["bearing"], lines)
-    depth = (_numbers(path, "depth", columns["depth"], lines, allow_empty=True)
+    bearing = _bearings(path, _numbers(path, "bearing", columns["bearing"], lines), lines)
+    depth = (_depths(path, _numbers(path, "depth", columns["depth"], lines, allow_empty=True),
+                     lines)
              if "depth" in columns else np.full(len(lines), np.nan))
     if "camera" in columns:
         _, camera = np.unique(np.asarray(columns["camera"]), return_inverse=True)
