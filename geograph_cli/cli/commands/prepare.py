@@ -1,4 +1,5 @@
-"""``geograph prepare``: read a dataset (Pasadena VOC, COCO, image folder) into DATA/index.gpkg."""
+"""``geograph prepare``: read a dataset (Pasadena VOC, COCO, YOLO, image folder) into
+DATA/index.gpkg."""
 
 from __future__ import annotations
 
