@@ -185,6 +185,20 @@ def test_label_files_without_an_image_are_skipped_and_counted(tmp_path: Path) ->
     assert skipped["w.txt"].startswith("image format not read: w.webp")
 
 
+def test_unreadable_or_escaping_label_files_skip_their_image(tmp_path: Path) -> None:
+    src = export(tmp_path / "src", {"images/a.jpg": None, "images/b.jpg": None,
+                                    "images/c.jpg": ["0 0.5 0.5 0.2 0.2"]})
+    (src / "labels" / "a.txt").write_bytes(b"0 0.5 0.5 0.2 0.2\n\xff\xfe\n")
+    outside = tmp_path / "elsewhere.txt"
+    outside.write_text("0 0.5 0.5 0.2 0.2\n")
+    (src / "labels" / "b.txt").symlink_to(outside)
+    records = read_yolo(src)
+    assert [c.image_id for c in records.cameras] == ["c"]
+    skipped = {Path(item.path).name: item.reason for item in records.skipped}
+    assert skipped["a.txt"] == "bad label file: not UTF-8 text"
+    assert skipped["b.txt"].startswith("bad label file: path outside dataset")
+
+
 def test_poses_from_exif_when_there_is_no_sidecar(tmp_path: Path) -> None:
     src = export(tmp_path, {"images/a.jpg": ["0 0.5 0.5 0.2 0.2"], "images/b.jpg": None},
                  poses=False)
@@ -217,6 +231,7 @@ def test_a_labelled_photo_turned_by_exif_orientation_is_skipped(tmp_path: Path) 
     ("data.yaml", "names: {zero: tree}\n", "is not a class index"),
     ("data.yaml", "train: images\n", "no 'names:'"),
     ("data.yaml", "names: [tree\n", "does not parse as YAML"),
+    ("data.yaml", "names: !!python/object/apply:os.getcwd []\n", "does not parse as YAML"),
 ])
 def test_missing_or_incomplete_class_names_are_refused(
         tmp_path: Path, names_file: str, names: str, message: str) -> None:
