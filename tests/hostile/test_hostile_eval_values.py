@@ -198,3 +198,84 @@ def test_matching_names_degrees_out_of_range() -> None:
     with pytest.raises(ValueError, match="true_lon holds values outside -180..180"):
         match_greedy(np.array([0.0]), np.array([0.0]), np.array([1.0]), np.array([0.0]),
                      np.array([190.0]))
+
+
+# --- a seeded fuzz of the map reader ------------------------------------------------------
+COORDS = [np.nan, np.inf, -np.inf, BIG, -BIG, 90.5, 180.5, -91.0, 1e-300, 0.0]
+SCORES = [np.nan, np.inf, "text", None, "", "=1+1", True, BIG, -1.0, "0.7"]
+
+
+def _mutant(rng: np.random.Generator, folder: Path, k: int) -> Path:
+    """One mutated objects layer: bad coordinates, scores, classes, geometry kinds,
+    missing columns, an empty layer or another CRS, in one of the map formats."""
+    n = int(rng.integers(0, 6))
+    lat = list(34.1 + rng.random(n) * 1e-3)
+    lon = list(-118.1 + rng.random(n) * 1e-3)
+    score: list = list(rng.random(n))
+    classes: list = ["tree"] * n
+    geometry: list = []
+    for i in range(n):
+        if rng.random() < 0.3:
+            (lat if rng.random() < 0.5 else lon)[i] = COORDS[rng.integers(len(COORDS))]
+        if rng.random() < 0.3:
+            score[i] = SCORES[rng.integers(len(SCORES))]
+        if rng.random() < 0.2:
+            classes[i] = [None, 7, "", "pole"][rng.integers(4)]
+        kind = rng.integers(10)
+        p = (lon[i], lat[i])
+        geometry.append(
+            shapely.Polygon([p, (p[0] + 1e-5, p[1]), (p[0], p[1] + 1e-5)]) if kind == 0
+            else shapely.LineString([p, (p[0] + 1e-5, p[1])]) if kind == 1
+            else shapely.MultiPoint([p, p]) if kind == 2
+            else None if kind == 3
+            else shapely.Point())
+        if kind > 4:
+            geometry[i] = shapely.Point(*p)
+    columns = {"score": pd.Series(score, dtype=object), "class": pd.Series(classes,
+                                                                           dtype=object)}
+    if rng.random() < 0.1:
+        columns.pop("score" if rng.random() < 0.5 else "class")
+    crs = ["EPSG:4326", "EPSG:4326", "EPSG:3857", None][rng.integers(4)]
+    frame = gpd.GeoDataFrame(columns, geometry=gpd.GeoSeries(geometry, dtype="geometry"),
+                             crs=crs)
+    suffix = [".gpkg", ".geojson", ".fgb", ".csv"][rng.integers(4)]
+    path = folder / f"m{k}{suffix}"
+    if suffix == ".csv":
+        table = pd.DataFrame({"lat": lat, "lon": lon, **columns})
+        table.to_csv(path, index=False)
+    else:
+        frame.to_file(path, layer="objects" if suffix == ".gpkg" else None, engine="pyogrio")
+    return path
+
+
+@pytest.mark.filterwarnings("ignore::UserWarning", "ignore::RuntimeWarning")
+def test_fuzz_map_reader_gives_usable_objects_or_a_data_error(tmp_path) -> None:
+    from geograph_cli.errors import DataError
+    from geograph_cli.evaluation.map import TruthObjects, evaluate_map, read_map_objects
+
+    truth = TruthObjects(np.array([34.1005]), np.array([-118.1005]), np.array([False]),
+                         np.array([1]), ["tree"])
+    rng = np.random.default_rng(27)
+    checked = 0
+    for k in range(40):
+        try:
+            path = _mutant(rng, tmp_path, k)
+        except Exception:  # a mutant the writer itself cannot store: nothing to read
+            continue
+        warned: list[str] = []
+        try:
+            pred = read_map_objects(path, warn=warned.append)
+        except DataError as exc:
+            assert "\n" not in str(exc) and path.name in str(exc), exc
+            continue
+        assert np.all(np.isfinite(pred.lat)) and np.all(np.abs(pred.lat) <= 90), path
+        assert np.all(np.isfinite(pred.lon)) and np.all(np.abs(pred.lon) <= 180), path
+        assert np.all(np.isfinite(pred.score)), path
+        assert len(warned) <= 1 and all(path.name in w for w in warned), warned
+        try:
+            evaluate_map(pred, truth, (4.0,), 4.0,
+                         any_class=pred.class_name is None or k % 2 == 0)
+        except DataError as exc:  # classes that share none of the truth's, or empty cells
+            assert "class" in str(exc), exc
+        checked += 1
+    assert checked >= 10
