@@ -67,7 +67,7 @@ def parse_class_list(text: str, known: list[str]) -> list[str]:
 
 
 def train(
-    data: list[Path] = typer.Option(..., "--data",
+    data: list[Path] = typer.Option(..., "--data", metavar="<path>",
                                     help="Prepared folder (geograph prepare); repeat it to "
                                          "train on several together (e.g. your photos and "
                                          "a synthetic city)."),
