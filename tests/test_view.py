@@ -240,13 +240,26 @@ def test_tiles_are_the_only_thing_the_page_may_load(tmp_path: Path) -> None:
                     reason="Chromium not found (Debian: apt-get install chromium)")
 def test_the_browser_check_sees_errors_and_outside_loads(tmp_path: Path) -> None:
     # The same page with a script error and an image from the network: both are caught.
+    # The page runs only scripts its policy names by hash, so the broken one's is added.
+    import base64
+    import hashlib
+
     view_map(write_map(tmp_path, None), tmp_path / "m.html", ViewOptions(thumbnails=0))
     html = (tmp_path / "m.html").read_text()
+    code = "notDefined();"
+    digest = base64.b64encode(hashlib.sha256(code.encode()).digest()).decode()
     broken = html.replace("</body>", '<img src="https://example.org/x.png">'
-                          "<script>notDefined();</script></body>", 1)
+                          f"<script>{code}</script></body>", 1)
     (tmp_path / "broken.html").write_text(broken)
-    dom = run_chromium(tmp_path / "profile", (tmp_path / "broken.html").resolve().as_uri(),
+    (tmp_path / "allowed.html").write_text(
+        broken.replace("script-src ", f"script-src 'sha256-{digest}' ", 1))
+    dom = run_chromium(tmp_path / "profile", (tmp_path / "allowed.html").resolve().as_uri(),
                        "--dump-dom", "--enable-logging=stderr", "--v=0")
     body = re.search(r"</head>\s*<body[^>]*>", dom.stdout).group(0)
     assert "notDefined" in body and "blocked: https://example.org" in body, body
     assert any(":CONSOLE" in line for line in dom.stderr.splitlines())
+    # Without its hash the added script does not run at all: blocked, and reported so.
+    dom = run_chromium(tmp_path / "profile2", (tmp_path / "broken.html").resolve().as_uri(),
+                       "--dump-dom")
+    body = re.search(r"</head>\s*<body[^>]*>", dom.stdout).group(0)
+    assert "notDefined" not in body and "blocked: inline (script-src" in body, body

@@ -9,6 +9,12 @@ green high), cameras as small blue dots, and on a click on an object its popup
 ``https://tile.openstreetmap.org/{z}/{x}/{y}.png``); without them the page loads nothing
 at all from anywhere, and a Content-Security-Policy in the page holds it to that.
 
+Every string from the map reaches the page as text: the data sits in a JSON block that
+is never run, our script builds popups and tooltips as DOM nodes (textContent, no HTML
+strings), the basemap's credit line is escaped, and the Content-Security-Policy allows
+only the page's own scripts by their SHA-256 hashes (no 'unsafe-inline', no inline event
+handlers), so markup smuggled in through a file name or class name could not run.
+
 ``PAGE.html#object=ID`` opens with that object's popup and rays. The page reports its
 own state in ``<body>``'s attributes for tests and scripts:
 ``data-gg-ready`` (the numbers drawn) once the data is on the map, ``data-gg-errors``
@@ -17,7 +23,10 @@ with any script error or blocked load.
 
 from __future__ import annotations
 
+import base64
+import hashlib
 import json
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -46,16 +55,48 @@ class PageData:
     meta: dict[str, str] = field(default_factory=dict)
 
 
+# A tile host: DNS labels (ASCII; punycode for others), the first of them may hold {s}
+# (Leaflet's subdomains), an optional port. It goes into the page's CSP as it stands, so
+# anything else (quotes, spaces, ';', userinfo) is refused rather than quoted.
+_LABEL = r"[A-Za-z0-9](?:[A-Za-z0-9-]*[A-Za-z0-9])?"
+_TILE_HOST = re.compile(rf"(?:[A-Za-z0-9-]*\{{s\}}[A-Za-z0-9-]*\.)?{_LABEL}(?:\.{_LABEL})*"
+                        r"(?::[0-9]{1,5})?")
+_TILE_URL = re.compile(r"(https?)://([^/?#]*)(/.*)", re.DOTALL)
+# Path and query: URL characters only, never quotes, angle brackets, backslashes or spaces.
+_TILE_PATH_CHARS = re.compile(r"[A-Za-z0-9._~%!$&()*+,;=:@/?-]*")
+# Leaflet's own placeholders ({-y}: TMS rows); any other {name} would stop its tile layer.
+_TILE_FIELDS = ("{s}", "{z}", "{x}", "{y}", "{-y}", "{r}")
+
+
 def check_tiles(url: str | None) -> str | None:
-    """A basemap URL template must be http(s) with {z}, {x} and {y}; UsageError if not."""
+    """A basemap URL template: http(s)://HOST/PATH with {z}, {x} and {y} (or {-y}), Leaflet's
+    placeholders only, and URL characters only; UsageError naming --tiles if not."""
     if url is None:
         return None
-    parts = urlsplit(url)
-    if parts.scheme not in ("http", "https") or not parts.netloc:
-        raise UsageError(f"--tiles {url!r}: give an http(s) URL template")
-    missing = [k for k in ("{z}", "{x}", "{y}") if k not in url]
+    shown = url if len(url) <= 120 else url[:117] + "..."
+    found = _TILE_URL.fullmatch(url)
+    if found is None:
+        raise UsageError(f"--tiles {shown!r}: give an http(s) URL template such as "
+                         "https://tile.openstreetmap.org/{z}/{x}/{y}.png")
+    _, host, rest = found.groups()
+    if not _TILE_HOST.fullmatch(host):
+        raise UsageError(f"--tiles {shown!r}: the host {host!r} is not a plain host name "
+                         "(letters, digits, '-' and '.', {s} in its first label, a :port)")
+    fields = re.findall(r"\{[^{}]*\}", rest)
+    unknown = sorted({f for f in fields if f not in _TILE_FIELDS or f == "{s}"})
+    if unknown:
+        raise UsageError(f"--tiles {shown!r}: unknown placeholder(s) {', '.join(unknown)} "
+                         "(Leaflet fills {z}, {x}, {y}, {-y}, {r}, and {s} in the host)")
+    bare = re.sub(r"\{[^{}]*\}", "", rest)
+    if not _TILE_PATH_CHARS.fullmatch(bare):
+        bad = sorted({c for c in bare if not _TILE_PATH_CHARS.fullmatch(c)})
+        raise UsageError(f"--tiles {shown!r}: characters not allowed in a URL template: "
+                         f"{' '.join(repr(c) for c in bad)}")
+    missing = [k for k in ("{z}", "{x}") if k not in fields]
+    if "{y}" not in fields and "{-y}" not in fields:
+        missing.append("{y}")
     if missing:
-        raise UsageError(f"--tiles {url!r}: the template lacks {', '.join(missing)}")
+        raise UsageError(f"--tiles {shown!r}: the template lacks {', '.join(missing)}")
     return url
 
 
@@ -110,7 +151,8 @@ _CSS = """<style>
 _SCRIPT = """
 (function () {
   var map = %(map)s;
-  var data = %(data)s;
+  // The data is a JSON block of the page, parsed, never run.
+  var data = JSON.parse(document.getElementById("gg-data").textContent);
   var edges = %(edges)s, colours = %(colours)s;
   function colour(score) {
     for (var i = 0; i < edges.length; i++) { if (score < edges[i]) { return colours[i]; } }
@@ -132,7 +174,9 @@ _SCRIPT = """
   data.cameras.forEach(function (c) {
     L.circleMarker([c.lat, c.lon], {radius: 4, color: "#1b1b1b", weight: 1, fillOpacity: 1,
       fillColor: "%(camera)s", className: "gg-camera"})
-      .bindTooltip(c.image + " (heading " + fmt(c.heading) + "\\u00b0)").addTo(cameras);
+      .bindTooltip(el("span", c.image + " (heading " +
+                      (c.heading === null ? "unknown" : fmt(c.heading) + "\\u00b0") + ")"))
+      .addTo(cameras);
   });
   data.objects.forEach(function (o) {
     var box = el("div", null, "gg-popup");
@@ -199,9 +243,45 @@ _SCRIPT = """
 """
 
 
+def _sha256(text: str) -> str:
+    return "'sha256-" + base64.b64encode(hashlib.sha256(text.encode("utf-8")).digest()
+                                         ).decode("ascii") + "'"
+
+
+_SCRIPT_BLOCK = re.compile(r"<script\b([^>]*)>(.*?)</script\s*>", re.DOTALL | re.IGNORECASE)
+_STYLE_BLOCK = re.compile(r"<style\b[^>]*>(.*?)</style\s*>", re.DOTALL | re.IGNORECASE)
+_DATA_TYPE = 'type="application/json"'
+_CSP_MARK, _DATA_MARK = "<!--gg-csp-->", "<!--gg-data-->"
+
+
+def _policy(html: str, tiles: str | None) -> str:
+    """The page's Content-Security-Policy: nothing from anywhere but the page's own scripts
+    and styles (by hash), data: images and the tile host's."""
+    scripts, styles = [], []
+    for attrs, body in _SCRIPT_BLOCK.findall(html):
+        if _DATA_TYPE in attrs:
+            continue  # data, never run
+        if "src" in attrs.lower():
+            raise RunError("the page would load a script from outside itself")
+        scripts.append(_sha256(body))
+    styles = [_sha256(body) for body in _STYLE_BLOCK.findall(html)]
+    image_src = "data:"
+    if tiles:
+        parts = urlsplit(tiles)
+        # A {s} subdomain: any subdomain of its parent (CSP's only wildcard is a first label).
+        labels = parts.netloc.split(".")
+        if "{s}" in labels[0]:
+            labels[0] = "*"
+        image_src += f" {parts.scheme}://{'.'.join(labels)}"
+    return (f"default-src 'none'; script-src {' '.join(dict.fromkeys(scripts))}; "
+            f"style-src {' '.join(dict.fromkeys(styles))}; img-src {image_src}; "
+            "font-src data:; base-uri 'none'; form-action 'none'")
+
+
 def map_page_html(data: PageData, tiles: str | None = None, attribution: str | None = None
                   ) -> str:
-    """The page as one HTML string (see the module notes); tiles: a checked URL template."""
+    """The page as one HTML string (see the module notes); tiles: a checked URL template,
+    attribution: plain text (escaped here; Leaflet shows it as HTML)."""
     import offlinefolium as folium
     from branca.element import Element, MacroElement
     from jinja2 import Template
@@ -212,47 +292,47 @@ def map_page_html(data: PageData, tiles: str | None = None, attribution: str | N
     # popups and icons), whose CSS asks for font files the page does not have.
     fmap.default_js = [(n, u) for n, u in fmap.default_js if n == "leaflet"]
     fmap.default_css = [(n, u) for n, u in fmap.default_css if n == "leaflet_css"]
-    image_src = "data:"
     if tiles:
-        folium.TileLayer(tiles=tiles, attr=attribution or urlsplit(tiles).netloc,
-                         max_zoom=22, max_native_zoom=19, name="basemap").add_to(fmap)
-        parts = urlsplit(tiles)
-        # The tile host may hold {s} subdomains: allow any subdomain of its parent.
-        host = parts.netloc.replace("{s}.", "*.")
-        image_src += f" {parts.scheme}://{host}"
+        credit = _escape(attribution if attribution else urlsplit(tiles).netloc)
+        folium.TileLayer(tiles=tiles, attr=credit, max_zoom=22, max_native_zoom=19,
+                         name="basemap").add_to(fmap)
     fmap.fit_bounds(_bounds(data))
-    policy = (f"default-src 'none'; script-src 'unsafe-inline'; style-src 'unsafe-inline'; "
-              f"img-src {image_src}; font-src data:")
     root = fmap.get_root()
-    root.header.add_child(Element(
-        f'<meta http-equiv="Content-Security-Policy" content="{policy}">'), name="gg_csp",
-        index=0)
+    # Branca elements are Jinja templates: only constant text goes in as one; the policy
+    # and the data replace these marks once the page is rendered.
+    root.header.add_child(Element(_CSP_MARK), name="gg_csp", index=0)
     root.header.add_child(Element(_GUARD), name="gg_guard", index=1)
     root.header.add_child(Element(_CSS), name="gg_css")
+    root.header.add_child(Element(_DATA_MARK), name="gg_data")
 
-    # The data goes in as a template variable, never into the template's own text.
     script = _SCRIPT % {
-        "map": "{{ this._parent.get_name() }}", "data": "{{ this.payload }}",
+        "map": "{{ this._parent.get_name() }}",
         "edges": json.dumps(list(SCORE_EDGES)), "colours": json.dumps(list(SCORE_HEX)),
         "camera": CAMERA_HEX, "ray": RAY_HEX,
     }
 
-    class _Data(MacroElement):
+    class _Script(MacroElement):
         _template = Template("{% macro script(this, kwargs) %}" + script + "{% endmacro %}")
 
-        def __init__(self, payload: str) -> None:
-            super().__init__()
-            self.payload = payload
-
-    _Data(_script_json({"title": data.title, "objects": data.objects,
-                        "cameras": data.cameras, "meta": data.meta})).add_to(fmap)
-    html = root.render()
+    _Script().add_to(fmap)
+    html = root.render().replace("\r\n", "\n").replace("\r", "\n")
+    if html.count(_CSP_MARK) != 1 or html.count(_DATA_MARK) != 1:
+        raise RunError("the page template changed: its marks are missing")
+    payload = _script_json({"title": data.title, "objects": data.objects,
+                            "cameras": data.cameras, "meta": data.meta})
+    html = html.replace(_DATA_MARK, f'<script {_DATA_TYPE} id="gg-data">{payload}</script>')
+    policy = _policy(html, tiles)
+    if re.search(r'["<>&\s]', policy.replace(" ", "")):
+        raise RunError("the page's Content-Security-Policy would not be a plain attribute")
+    html = html.replace(_CSP_MARK,
+                        f'<meta http-equiv="Content-Security-Policy" content="{policy}">')
     return html.replace("<head>", f"<head>\n<title>{_escape(data.title)}</title>", 1)
 
 
 def _escape(text: str) -> str:
+    """Text as HTML text or a quoted attribute value."""
     return (text.replace("&", "&amp;").replace("<", "&lt;").replace(">", "&gt;")
-            .replace('"', "&quot;"))
+            .replace('"', "&quot;").replace("'", "&#x27;"))
 
 
 def write_map_page(path: Path, data: PageData, tiles: str | None = None,

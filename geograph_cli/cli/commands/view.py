@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
+from rich.markup import escape
 
 from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.validate import existing_path, output_file
@@ -24,13 +25,16 @@ def view_command(
                                    "braces, as in README (default: none; the page then loads "
                                    "nothing from the network)."),
     attribution: str = typer.Option(None, "--attribution",
-                                    help="Credit line of the basemap (default: its host)."),
+                                    help="Credit line of the basemap, shown as plain text "
+                                         "(default: its host)."),
     thumbnails: int = typer.Option(3, "--thumbnails",
                                    help="Image crops per object, best detections first "
                                         "(0: none)."),
     images: Path = typer.Option(None, "--images",
                                 help="Folder to look for photos the map's paths no longer "
-                                     "reach (by file name or image id)."),
+                                     "reach: matched on the longest part of their recorded "
+                                     "path (or image id) it holds; a name two photos share "
+                                     "is refused."),
     overwrite: bool = typer.Option(False, "--overwrite", help="Replace an existing page."),
 ) -> None:
     """Write a map as one HTML page (Leaflet embedded): objects coloured by score, cameras,
@@ -54,11 +58,12 @@ def view_command(
 
     check_suffix(map_file, "MAP")
     check_tiles(tiles)
+    # Messages name files and values from the map: shown as they are, never as markup.
     result = view_map(map_file, out, ViewOptions(tiles=tiles, attribution=attribution,
                                                  thumbnails=thumbnails, images=images),
-                      warn)
-    info(f"wrote {result.path}: {result.objects} objects, {result.cameras} cameras, "
-         f"{result.rays} rays, {result.thumbnails} image crops")
+                      lambda message: warn(escape(message)))
+    info(escape(f"wrote {result.path}: {result.objects} objects, {result.cameras} cameras, "
+                f"{result.rays} rays, {result.thumbnails} image crops"))
 
 
 def register(app: typer.Typer) -> None:
