@@ -197,8 +197,10 @@ def spreadsheet_safe(table: pd.DataFrame) -> pd.DataFrame:
 
 
 def write_csv_frame(table: pd.DataFrame, path: Path) -> None:
-    """The one way a table goes to a CSV file: formula starts quoted (spreadsheet_safe)."""
-    spreadsheet_safe(table).to_csv(path, index=False)
+    """The one way a table goes to a CSV file: formula starts quoted (spreadsheet_safe),
+    lines ended by CRLF as RFC 4180 has them, so a cell holding a CR is quoted too (with
+    LF endings the csv module leaves it bare, and a reader splits the row there)."""
+    spreadsheet_safe(table).to_csv(path, index=False, lineterminator="\r\n")
 
 
 def _unquoted(table: pd.DataFrame) -> pd.DataFrame:
