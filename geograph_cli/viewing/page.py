@@ -106,7 +106,9 @@ def _read(path: Path, layer: str | None) -> Any:
     from geograph_cli.export.vector import read_layer
 
     try:
-        return read_layer(path, layer)
+        # NaN coordinates are checked row by row later, not warned about by shapely here.
+        with np.errstate(invalid="ignore"):
+            return read_layer(path, layer)
     except GeoGraphError:
         raise
     except Exception as exc:  # pyogrio and pyproj raise many types for a damaged file
@@ -119,7 +121,8 @@ def _geographic(frame: Any, name: str, map_path: Path) -> Any:
     """The layer in EPSG:4326 (a layer without a CRS is taken to be in it)."""
     try:
         if len(frame) and frame.crs is not None and frame.crs.to_epsg() != 4326:
-            return frame.to_crs("EPSG:4326")
+            with np.errstate(invalid="ignore"):
+                return frame.to_crs("EPSG:4326")
     except Exception as exc:  # pyproj's errors for a CRS it cannot convert
         raise DataError(f"the {name} layer's CRS cannot be converted to latitude/longitude "
                         f"({exc.__class__.__name__})", path=map_path) from exc

@@ -240,6 +240,16 @@ def test_a_layer_without_geometry_is_left_out_or_refused(cli, tmp_path) -> None:
     assert_one_line(res.stderr, "n.gpkg", "objects layer has no geometry")
 
 
+def test_a_projected_layer_is_shown_in_latitude_longitude(cli, tmp_path) -> None:
+    layers = base_layers(write_photo(tmp_path / "a.jpg"))
+    layers["objects"] = layers["objects"].to_crs("EPSG:32611")  # UTM metres
+    res = view(cli, write_gpkg(tmp_path / "m.gpkg", layers))
+    assert res.code == 0 and not warnings(res.stderr), res.stderr
+    objects = page_data(tmp_path / "m.html")["objects"]
+    assert np.allclose([o["lat"] for o in objects], LAT, atol=1e-7)
+    assert np.allclose([o["lon"] for o in objects], LON, atol=1e-7)
+
+
 # --- photos in --images ------------------------------------------------------------------
 
 GREEN, RED = (40, 200, 40), (40, 40, 220)  # BGR
@@ -314,11 +324,12 @@ def test_a_file_name_with_markup_characters_is_reported_as_it_is(cli, tmp_path) 
 
 ODD_VALUES = [NAN, INF, -INF, 1e308, -1e308, 2 ** 63 - 1, -1, 0, "", "nan", "inf", "x",
               "1e999", "<b>", "[/x]", None, True]
-SHAPES = [shapely.Point(NAN, NAN), shapely.Point(INF, 0), shapely.Point(0, 1e308),
-          shapely.Point(), shapely.LineString(), shapely.box(0, 0, 1, 1),
-          shapely.MultiPoint([(0, 0), (1, 1)]), shapely.LineString([(0, 0), (NAN, 1)]),
-          shapely.GeometryCollection([shapely.Point(0, 0)]), shapely.Point(LON[0], LAT[0]),
-          None]
+with np.errstate(invalid="ignore"):  # the NaN vertex is the point
+    SHAPES = [shapely.Point(NAN, NAN), shapely.Point(INF, 0), shapely.Point(0, 1e308),
+              shapely.Point(), shapely.LineString(), shapely.box(0, 0, 1, 1),
+              shapely.MultiPoint([(0, 0), (1, 1)]), shapely.LineString([(0, 0), (NAN, 1)]),
+              shapely.GeometryCollection([shapely.Point(0, 0)]),
+              shapely.Point(LON[0], LAT[0]), None]
 
 
 def mutate_layers(layers: dict[str, Any], rng: random.Random) -> None:
