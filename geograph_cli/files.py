@@ -1,4 +1,5 @@
-"""File-system helpers for the commands' outputs: permissions and uninterruptible steps.
+"""File-system helpers for the commands' outputs: permissions, uninterruptible steps,
+staging names, and the one-line words for a write that failed.
 
 ``tempfile.mkstemp`` and ``mkdtemp`` create files 0600 and folders 0700 whatever the
 user's umask, and a file written to a temporary name and renamed into place keeps that
@@ -11,8 +12,9 @@ Staging: every output is written under a temporary name beside it,
 ``.<name>.<pid>-<random>.tmp`` (a file or a folder), then renamed into place. A long
 output name is cut to 48 bytes plus a hash of the whole name in that temporary name, so
 an output whose own name fits the file system also fits its staging name. A staging
-entry whose process is gone (killed before it could clean up) is stale: the next write of
-the same output removes it (``remove_stale_staging``).
+entry whose process is gone (killed before it could clean up) is stale: the next process
+to write into that folder removes it (once per folder), and ``remove_stale_staging``
+removes one output's on demand.
 
 ``spreadsheet_text`` guards CSV text cells against formula injection (a spreadsheet runs a
 cell that starts with ``=``, ``+``, ``-`` or ``@``); ``plain_text`` undoes it on reading.
@@ -44,6 +46,8 @@ STAGING_SUFFIX = ".tmp"
 _ACTIVE: set[str] = set()
 # The characters tempfile's random names are made of.
 _RANDOM = "[a-z0-9_]{8}"
+_ANY_OURS = re.compile(rf"\..+\.(\d+)-{_RANDOM}{re.escape(STAGING_SUFFIX)}")
+_SWEPT: set[str] = set()  # folders this process has removed stale staging from
 _WHY = {errno.ENOSPC: "no space left on the device", errno.EDQUOT: "disk quota exceeded",
         errno.ENAMETOOLONG: "file name too long", errno.EACCES: "permission denied",
         errno.EPERM: "operation not permitted", errno.EROFS: "read-only file system",
@@ -239,10 +243,28 @@ def _staging_prefix(target: Path) -> str:
     return f".{short_name(target.name)}.{os.getpid()}-"
 
 
+def _sweep_once(folder: Path) -> None:
+    """Remove the stale staging entries in folder (any output's), the first time this
+    process writes there: once, so writing thousands of files into one folder does not
+    list it thousands of times."""
+    key = os.path.abspath(folder)
+    if key in _SWEPT:
+        return
+    _SWEPT.add(key)
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return
+    for entry in entries:
+        match = _ANY_OURS.fullmatch(entry.name)
+        if match is not None and _process_gone(int(match.group(1)), Path(entry.path)):
+            release_staging(entry.path)
+
+
 def make_staging_dir(target: Path | str) -> Path:
-    """A fresh staging folder beside target (stale ones of target removed first)."""
+    """A fresh staging folder beside target (stale staging there removed first)."""
     target = Path(target)
-    remove_stale_staging(target)
+    _sweep_once(target.parent)
     path = Path(tempfile.mkdtemp(prefix=_staging_prefix(target), suffix=STAGING_SUFFIX,
                                  dir=target.parent))
     _ACTIVE.add(str(path))
@@ -250,9 +272,10 @@ def make_staging_dir(target: Path | str) -> Path:
 
 
 def make_staging_file(target: Path | str) -> tuple[int, Path]:
-    """A fresh staging file beside target, open (fd, path); stale ones removed first."""
+    """A fresh staging file beside target, open (fd, path); stale staging there removed
+    first."""
     target = Path(target)
-    remove_stale_staging(target)
+    _sweep_once(target.parent)
     fd, name = tempfile.mkstemp(prefix=_staging_prefix(target), suffix=STAGING_SUFFIX,
                                 dir=target.parent)
     _ACTIVE.add(name)
