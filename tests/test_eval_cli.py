@@ -283,8 +283,9 @@ def test_bad_map_inputs_exit_1_with_one_line(cli, tiny, tmp_path) -> None:
     assert res.code == 1 and "no images in split 'nosuch'" in _one_line(res.stderr)
     res = cli("eval", "--model", tiny["run"], "--data", tiny["data"], "--split", "nosuch")
     assert res.code == 1 and "no scenes in split 'nosuch'" in _one_line(res.stderr)
-    res = cli("eval", "--model", tiny["det"], "--data", tiny["data"])
-    assert res.code == 1 and "--stage all" in _one_line(res.stderr)
+    # A detector-only run is scored on detection alone, with --baselines left out.
+    res = cli("eval", "--model", tiny["det"], "--data", tiny["data"], "--baselines")
+    assert res.code == 0 and "--baselines left out" in res.stderr
 
 
 @pytest.mark.parametrize(
