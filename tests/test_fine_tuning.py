@@ -158,3 +158,15 @@ def test_an_unknown_class_to_train_is_refused_by_name(cli, tiny_data: Path, tmp_
     assert res.code == 2
     assert "--classes: lamp not in the data's classes (tree)" in res.stderr
     assert not (tmp_path / "r").exists()
+
+
+def test_the_word_reference_names_the_packaged_model_unless_a_path_has_that_name(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from geograph_cli.model.checkpoint import resolve_checkpoint
+    from geograph_cli.model.reference import REFERENCE_MODEL
+
+    monkeypatch.chdir(tmp_path)
+    assert resolve_checkpoint(Path("reference")) == REFERENCE_MODEL
+    (tmp_path / "reference").mkdir()
+    (tmp_path / "reference" / "best.pt").write_bytes(b"")
+    assert resolve_checkpoint(Path("reference")) == Path("reference") / "best.pt"

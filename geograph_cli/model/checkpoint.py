@@ -67,8 +67,18 @@ def inference_checkpoint(ckpt: Checkpoint, dtype: torch.dtype = torch.float16) -
     return replace(ckpt, model_state=state, optimizer_state=None, rng_state={})
 
 
+REFERENCE_WORD = "reference"  # --model reference: the model packaged with geograph
+
+
 def resolve_checkpoint(model: Path) -> Path:
-    """A run folder (its best.pt, else last.pt) or a checkpoint file -> the file to load."""
+    """A run folder (its best.pt, else last.pt), a checkpoint file, or the word
+    'reference' (the packaged model, unless a file or folder of that name exists)."""
+    if str(model) == REFERENCE_WORD and not model.exists():
+        from geograph_cli.model.reference import REFERENCE_MODEL
+
+        if not REFERENCE_MODEL.is_file():
+            raise RunError("reference: this build of geograph has no packaged model")
+        return REFERENCE_MODEL
     if model.is_dir():
         for name in (BEST_NAME, LAST_NAME):
             if (model / name).is_file():

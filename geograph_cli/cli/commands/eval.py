@@ -38,8 +38,9 @@ def eval_command(
         help="With --haversine: match map objects to true objects whatever their class "
              "(default: within each class, when the map has a class column)."),
     model: Path = typer.Option(None, "--model",
-                               help="Run folder or checkpoint to evaluate (without --model "
-                                    "and --haversine: the newest runs/*/best.pt, as map)."),
+                               help="Run folder or checkpoint to evaluate ('reference': the "
+                                    "packaged model; without --model and --haversine: the "
+                                    "newest runs/*/best.pt, as map)."),
     data: Path = typer.Option(None, "--data", help="Prepared folder to run --model on."),
     device: DeviceOption = "auto",
     split: str = typer.Option(None, "--split", metavar="SPLIT",
@@ -88,7 +89,10 @@ def eval_command(
     if ignore is not None:
         existing_path("--ignore", ignore)
     if model is not None:
-        existing_path("--model", model)
+        from geograph_cli.model.checkpoint import REFERENCE_WORD
+
+        if str(model) != REFERENCE_WORD:
+            existing_path("--model", model)
         if data is None:
             raise UsageError("--model needs --data DATA (the prepared dataset)")
         existing_path("--data", data)

@@ -127,7 +127,8 @@ def map_command(
                                help="Folder of posed JPEG/PNG images, or a prepared DATA."),
     model: Path = typer.Option(None, "--model",
                                help="Run folder (best.pt / last.pt) or a .pt (default: the "
-                                    "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt). A "
+                                    "newest runs/*/best.pt, or $GEOGRAPH_RUNS/*/best.pt; "
+                                    "'reference': the packaged model). A "
                                     "detector-only run (train --stage detector) maps by "
                                     "geometry alone."),
     out: Path = typer.Option(Path("map.gpkg"), "--out", "-o",

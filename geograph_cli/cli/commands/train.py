@@ -110,8 +110,9 @@ def train(
     weights: Path = typer.Option(None, "--weights",
                                  help="Backbone weights file (lukemelas or timm naming)."),
     init_detector: Path = typer.Option(None, "--init-detector",
-                                       help="Start from a detector-stage run (folder or .pt); "
-                                            "required by --stage association."),
+                                       help="Start the detector from a trained run (folder or "
+                                            ".pt; 'reference': the packaged model); required by "
+                                            "--stage association (a detector-stage run)."),
     no_augment: bool = typer.Option(False, "--no-augment", help="Turn augmentation off."),
     calibrate_edges: bool = typer.Option(
         False, "--calibrate-edges",
