@@ -32,6 +32,7 @@ import numpy as np
 
 from geograph_cli.data.imageinfo import DEFAULT_MAX_PIXELS
 from geograph_cli.errors import DataError
+from geograph_cli.files import printable
 
 LAYERS = ("objects", "detections", "cameras", "rays")
 # Provenance rows shown on the page (all of them are in the map's meta table).
@@ -598,7 +599,7 @@ def view_map(map_path: Path, out: Path, options: ViewOptions | None = None,
     skips = Skips()
     thumbs = object_thumbnails(layers.get("detections"), map_path.parent, options, missing,
                                skips, lambda message: issue(f"{map_path}: {message}"))
-    data = page_data(layers, meta, f"GeoGraph map {map_path.name}", thumbs, skips)
+    data = page_data(layers, meta, f"GeoGraph map {printable(map_path.name)}", thumbs, skips)
     if len(layers["objects"]) and not data.objects:
         raise DataError(f"no object can be shown: objects: {skips.describe('objects')}",
                         path=map_path)

@@ -179,6 +179,7 @@ def test_markup_in_map_strings_never_runs_in_headless_chromium(tmp_path) -> None
                            "--dump-dom").stdout
         body = re.search(r"</head>\s*<body[^>]*>", dom).group(0)
         assert 'data-harness-opened="6"' in body and "data-gg-ready" in body, body
+        assert "blocked: inline" not in body, body  # the page's own scripts and styles run
         assert re.search(r"<title>(.*?)</title>", dom).group(1) == "GeoGraph map m.gpkg"
         # Every string is there, as text: tooltips, popups, legend and credit line.
         for tag in ("CAMERA", "CLASS", "COLUMN", "VALUE", "META", "ATTRIBUTION"):
