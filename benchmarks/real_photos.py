@@ -6,7 +6,7 @@ a prepared real set (``geograph prepare datasets/real --out DATA``) with ``geogr
 in one table and one JSON file.
 
     python benchmarks/real_photos.py --data DATA --split test \\
-        --model geograph_cli/model/reference/synth_trees.pt --model runs/real
+        --model geograph_cli/model/reference/street_trees.pt --model runs/real
 
 ``--leave-one-out`` measures fine-tuning on a new place instead: for each place of the
 real set (``datasets/real/splits.csv``), the set is rebuilt with that place as test and
@@ -16,7 +16,7 @@ time (extra synthetic data with ``--extra-data``), and the result is scored on t
 left out:
 
     python benchmarks/real_photos.py --leave-one-out \\
-        --init geograph_cli/model/reference/synth_trees.pt \\
+        --init geograph_cli/model/reference/street_trees.pt \\
         --minutes 10 --places lege --work lopo/
 
 Results go to ``benchmarks/results/real_photos.json`` (``--out`` to change), with the

@@ -84,7 +84,7 @@ def test_reference_model_then_error(workdir, tiny_pt, monkeypatch) -> None:
     monkeypatch.setattr(runs, "REFERENCE_MODEL", tiny_pt)
     choice = runs.default_model()
     assert choice.path == tiny_pt and "reference model" in choice.note
-    assert "synthetic streets" in choice.note
+    assert "trained on" in choice.note and "--init-detector reference" in choice.note
 
 
 def test_next_run_dir_numbers_like_ultralytics(tmp_path) -> None:
@@ -125,7 +125,7 @@ def test_map_falls_back_to_the_reference_model(cli, city, workdir, tiny_pt, monk
     monkeypatch.setattr(runs, "REFERENCE_MODEL", tiny_pt)
     res = cli("map", city, "-o", "trees.gpkg", *LOW)
     assert res.code == 0, res.stderr
-    assert "using the reference model (trained on synthetic streets" in res.stderr
+    assert "using the reference model (trained on " in res.stderr
 
 
 def test_train_without_out_then_map_without_model(cli, workdir, tmp_path_factory) -> None:
@@ -153,3 +153,15 @@ def test_train_without_out_then_map_without_model(cli, workdir, tmp_path_factory
 def test_train_without_out_refuses_resume(cli, workdir) -> None:
     res = cli("train", "--data", workdir, "--resume")
     assert res.code == 2 and "--resume needs --out" in res.stderr
+
+
+def test_the_reference_note_names_what_the_model_learnt_from_and_scored(tmp_path) -> None:
+    from geograph_cli.model.reference import reference_note
+
+    card = tmp_path / "card.json"
+    card.write_text('{"trained_on": "real photos of two towns", "real_test_ap50": 0.61234, '
+                    '"real_test_images": 125, "real_test_places": "Lund and Lège"}')
+    note = reference_note(card)
+    assert "trained on real photos of two towns" in note
+    assert "tree AP@0.5 0.61 on 125 real test photos of Lund and Lège" in note
+    assert "trained on synthetic streets" in reference_note(tmp_path / "no-card.json")

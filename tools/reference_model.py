@@ -29,7 +29,7 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-DEFAULT_DEST = ROOT / "geograph_cli" / "model" / "reference" / "synth_trees.pt"
+DEFAULT_DEST = ROOT / "geograph_cli" / "model" / "reference" / "street_trees.pt"
 SIZE = "512x256"
 
 

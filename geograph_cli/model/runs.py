@@ -24,13 +24,11 @@ from pathlib import Path
 
 from geograph_cli.errors import UsageError
 from geograph_cli.model.checkpoint import BEST_NAME, GEOGRAPH_KIND
-from geograph_cli.model.reference import REFERENCE_MODEL
+from geograph_cli.model.reference import REFERENCE_MODEL, reference_note
 
 RUNS_ENV = "GEOGRAPH_RUNS"
 RUNS_DIR = "runs"
 RUN_NAME = "train"
-REFERENCE_NOTE = ("using the reference model (trained on synthetic streets; train your own "
-                  "with geograph train --data DATA/)")
 
 
 @dataclass(frozen=True)
@@ -83,7 +81,7 @@ def default_model(cwd: Path | None = None, reference: Path | None = None) -> Mod
         return ModelChoice(best, f"using the newest run's model {best} (--model to choose)")
     reference = REFERENCE_MODEL if reference is None else reference
     if reference.is_file():
-        return ModelChoice(reference, REFERENCE_NOTE)
+        return ModelChoice(reference, reference_note())
     where = (f"${RUNS_ENV} = {root}" if os.environ.get(RUNS_ENV, "").strip()
              else str(root.absolute()))
     raise UsageError(f"no model: no run with a {BEST_NAME} under {where}; train one with "
