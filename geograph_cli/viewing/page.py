@@ -361,12 +361,6 @@ def _common_tail(a: tuple[str, ...], b: tuple[str, ...]) -> int:
     return n
 
 
-def find_photo(image_path: str | None, image_id: str | None, map_dir: Path,
-               images: Path | None) -> Path | None:
-    """The photo of one detection (PhotoFinder); None when none exists."""
-    return PhotoFinder(map_dir, images).find(image_path, image_id)
-
-
 def crop_thumbnail(rgb: np.ndarray, box: np.ndarray, height: int, quality: int = 80
                    ) -> tuple[str, int]:
     """A box (x0, y0, x1, y1 image pixels) of an (H, W, 3) RGB image, padded by 15 %,
