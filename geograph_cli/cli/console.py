@@ -10,6 +10,7 @@ from __future__ import annotations
 import logging
 
 from rich.console import Console
+from rich.markup import escape
 
 stdout = Console(soft_wrap=True)
 stderr = Console(stderr=True, soft_wrap=True)
@@ -39,16 +40,16 @@ def quiet() -> bool:
 def info(message: str) -> None:
     """A progress or status message for a person (stderr); silent under -q."""
     if _level > QUIET:
-        stderr.print(message, highlight=False)
+        stderr.print(escape(message), highlight=False)
 
 
 def detail(message: str) -> None:
     """More detail for -v (stderr): timings, resolved settings."""
     if _level >= VERBOSE:
-        stderr.print(f"[dim]{message}[/dim]", highlight=False)
+        stderr.print(f"[dim]{escape(message)}[/dim]", highlight=False)
 
 
 def warn(message: str) -> None:
     """A warning for a person (stderr), e.g. a skipped input; silent under -q."""
     if _level > QUIET:
-        stderr.print(f"[yellow]warning:[/yellow] {message}", highlight=False)
+        stderr.print(f"[yellow]warning:[/yellow] {escape(message)}", highlight=False)
