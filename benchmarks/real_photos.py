@@ -19,8 +19,8 @@ left out:
         --init geograph_cli/model/reference/street_trees.pt \\
         --minutes 10 --places lege --work lopo/
 
-Results go to ``benchmarks/results/real_photos.json`` (``--out`` to change), with the
-command, the commit and the machine.
+Results go to ``benchmarks/results/real_photos.json`` (``real_photos_lopo.json`` with
+``--leave-one-out``; ``--out`` to change), with the command, the commit and the machine.
 """
 
 from __future__ import annotations
@@ -162,9 +162,12 @@ def main() -> None:
     ap.add_argument("--minutes", type=float, default=10.0)
     ap.add_argument("--image-size", default="512x384")
     ap.add_argument("--work", type=Path, default=Path("real-photos-work"))
-    ap.add_argument("--out", type=Path, default=RESULTS)
+    ap.add_argument("--out", type=Path)
     args = ap.parse_args()
-    result: dict = {"suite": "real_photos", "command": shlex.join(sys.argv),
+    if args.out is None:
+        args.out = RESULTS.with_name("real_photos_lopo.json") if args.leave_one_out else RESULTS
+    suite = "real_photos_lopo" if args.leave_one_out else "real_photos"
+    result: dict = {"suite": suite, "command": shlex.join(sys.argv),
                     "commit": commit(), "machine": machine()}
     if args.leave_one_out:
         if args.init is None:

@@ -62,7 +62,7 @@ def real_photos(result: dict) -> list[str]:
     return lines + _provenance(result)
 
 
-RENDERERS = {"real_photos": real_photos}
+RENDERERS = {"real_photos": real_photos, "real_photos_lopo": real_photos}
 
 
 def sections(results: Path) -> dict[str, list[str]]:
