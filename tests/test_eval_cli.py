@@ -113,8 +113,7 @@ def test_model_with_baselines_json_and_plots(cli, tiny, tmp_path) -> None:
                     "edge_f1", "geo_mae_m", "geo_median_m", "geo_p90_m"):
             assert key in figures, (method, key)
     # Same detector, same detections: the geometry row differs in association only.
-    assert payload["methods"]["geometry"]["det_map"] == payload["methods"]["ours"]["det_map"] \
-        or np.isnan(payload["methods"]["ours"]["det_map"])
+    assert payload["methods"]["geometry"]["det_map"] == payload["methods"]["ours"]["det_map"]
     for name in ("model_error_hist.png", "model_reid_pr.png", "model_map.png",
                  "model_objects_per_true.png"):
         assert cv2.imread(str(tmp_path / "p" / name)) is not None, name

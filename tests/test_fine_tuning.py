@@ -170,3 +170,16 @@ def test_the_word_reference_names_the_packaged_model_unless_a_path_has_that_name
     (tmp_path / "reference").mkdir()
     (tmp_path / "reference" / "best.pt").write_bytes(b"")
     assert resolve_checkpoint(Path("reference")) == Path("reference") / "best.pt"
+
+
+def test_json_reports_are_strict_json_with_null_for_a_missing_figure(tmp_path: Path) -> None:
+    from geograph_cli.export.jsonfile import strict_json, write_json
+
+    payload = {"a": float("nan"), "b": [1.0, float("inf"), np.float32(2.5)],
+               "c": {"d": np.float64("nan"), "e": "text"}, "n": np.int64(3)}
+    write_json(tmp_path / "r.json", payload)
+    text = (tmp_path / "r.json").read_text()
+    assert "NaN" not in text and "Infinity" not in text
+    assert json.loads(text) == {"a": None, "b": [1.0, None, 2.5], "c": {"d": None, "e": "text"},
+                                "n": 3}
+    assert strict_json((1.0, float("-inf"))) == [1.0, None]

@@ -132,6 +132,7 @@ def train(
     from geograph_cli.cli.progress import loss_bar
     from geograph_cli.data.combined import combine_datasets, keep_classes
     from geograph_cli.data.index import PreparedDataset
+    from geograph_cli.export.jsonfile import strict_json
     from geograph_cli.model.checkpoint import LAST_NAME
     from geograph_cli.model.geograph import GeoGraphConfig
     from geograph_cli.runtime import DistributedContext
@@ -196,13 +197,12 @@ def train(
                    max_pixels=max_pixels, amp=amp)
     result = train_run(job, ctx, progress=loss_bar, note=info, warn=warn)
     if ctx.is_main:
-        stdout.print_json(json.dumps({"epochs": result.epochs, "steps": result.steps,
-                                      "seconds": round(result.seconds, 1),
-                                      "last": result.metrics, "best": result.best,
-                                      "world_size": ctx.world_size,
-                                      "rank_fingerprints": result.rank_fingerprints,
-                                      "skipped_images": result.skipped_images,
-                                      "run": str(out)}))
+        summary = {"epochs": result.epochs, "steps": result.steps,
+                   "seconds": round(result.seconds, 1), "last": result.metrics,
+                   "best": result.best, "world_size": ctx.world_size,
+                   "rank_fingerprints": result.rank_fingerprints,
+                   "skipped_images": result.skipped_images, "run": str(out)}
+        stdout.print_json(json.dumps(strict_json(summary), allow_nan=False))
         if result.skipped_images:
             counts = ", ".join(f"{n} {r}" for r, n in result.skipped_images.items())
             warn(f"skipped images (left out of their scenes): {counts}")
