@@ -17,7 +17,7 @@ import geograph_cli
 ROOT = Path(geograph_cli.__file__).resolve().parent
 PKG = "geograph_cli"
 
-# Floors, lowest first (README, "Code map"). "" is the package root (its __version__).
+# Floors, lowest first (docs/design.md, "Code map"). "" is the package root (its __version__).
 FLOORS: dict[str, int] = {
     "": 0, "errors": 0, "files": 0, "geometry": 0, "clustering": 0,
     "data": 1, "model": 1, "metrics": 1, "export": 1, "synth": 1, "runtime": 1,

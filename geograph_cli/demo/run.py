@@ -75,7 +75,7 @@ class DemoConfig:
     test_fraction: float = 0.25
     workers: int = 0
     bn_recalibration_scenes: int = 20
-    # The detector alone first (README, "Design"); each stage gets at least one step.
+    # The detector alone first (docs/design.md); each stage gets at least one step.
     detector_fraction: float = 0.5
     max_range_m: float = 70.0  # trees annotated up to this far from a camera (synth)
 
@@ -153,7 +153,7 @@ def make_city(out: Path, cfg: DemoConfig, overlapping_scenes: bool = True
 def recalibrate_batchnorm(model: torch.nn.Module, scenes: SceneDataset, max_scenes: int,
                           scenes_per_batch: int = 2) -> int:
     """Re-estimate every BatchNorm's running mean and variance as a plain average over up to
-    max_scenes scenes (forward passes in train mode, no gradients; README, "Design": why);
+    max_scenes scenes (forward passes in train mode, no gradients; docs/design.md: why);
     returns the scenes used. The model's train/eval mode and BN momenta are restored.
     """
     from geograph_cli.training.samples import collate_scenes

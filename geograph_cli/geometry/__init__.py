@@ -1,6 +1,6 @@
 """Camera models, flat-ground projection, geodesy and ray triangulation.
 
-Conventions (shared by every module; the README's "Conventions"):
+Conventions (shared by every module; docs/design.md, "Conventions"):
 - heading and azimuth: degrees clockwise from true north;
 - equirectangular W x H: column W/2 looks along the heading, column x has azimuth
   heading + (x / W - 0.5) * 360; row y has tilt (H/2 - y) * 180 / H degrees (up positive);

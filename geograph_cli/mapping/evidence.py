@@ -18,7 +18,7 @@ DEFAULT_MAX_RANGE_M = 30.0
 # objects score low against the trees most cameras agree on. A share of the map's own
 # median, not a fixed score, so the cut follows a detector whose scores run lower on
 # unfamiliar images. 0.55 was best of 0.45-0.65 for F1 at 4 m on the eleven fresh
-# synthetic cities; `check` would take a little more (README, Results, "Score cut and far
+# synthetic cities; `check` would take a little more (docs/results-synthetic.md, "Score cut and far
 # views").
 MIN_SCORE_SHARE = 0.55
 

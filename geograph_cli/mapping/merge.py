@@ -22,7 +22,7 @@ from geograph_cli.geometry import triangulate_rays
 # Objects of one class nearer than this that are seldom seen together are one object that
 # association split (join_split_objects): kerb trees stand 4 m apart or more, and one tree's
 # two halves lie within their own uncertainty of each other after refinement. Measured at
-# 1.5-3 m on the fresh cities (README, Results, "Split objects joined").
+# 1.5-3 m on the fresh cities (docs/results-synthetic.md).
 JOIN_RADIUS_M = 2.0
 
 if TYPE_CHECKING:

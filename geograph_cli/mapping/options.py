@@ -24,7 +24,7 @@ OBJECT_SCORES = ("evidence", "detections")
 # The edge threshold of window association. Window scores are means over windows of the
 # GNN's and geometry's probabilities (edges 'mean'), not the GNN's scene probabilities the
 # model's own threshold is for; 0.25 was best of 0.15-0.5 at 2 and 4 m on four fresh
-# synthetic cities (README, Results, "Association rounds").
+# synthetic cities (docs/results-synthetic.md).
 WINDOW_EDGE_THRESHOLD = 0.25
 # Association rounds of a windows map, one process or torchrun (the second scores
 # geometry on the cameras refined after the first).

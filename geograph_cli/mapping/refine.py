@@ -25,7 +25,7 @@ from geograph_cli.mapping.localize import DetectionPlaces
 # Refined cameras that moved this share of --gps-sigma (RMS per axis) or more: the GPS is
 # likely worse than the prior lets them move. Measured at --gps-sigma 2 on track-smoothed
 # cameras: 0.41-0.72 on sixteen cities with GPS errors of 1-2.5 m, 0.73-1.02 on ten at
-# 3-6 m (README, Results).
+# 3-6 m (docs/results-synthetic.md).
 GPS_HINT_SHARE = 0.8
 
 
@@ -55,9 +55,9 @@ class RefineOptions:
     the floor and this fraction of its box's angular width, times 1 + its range /
     bearing_range_m (far views count less). The detector's bearings err by about 1.7
     degrees (robust sd against the truth on the fresh cities) at every range, so the
-    default is 2 degrees, no box term, and a mild rise with range (30 m); the box rule
-    of sessions 3-10 (0.1 of the width, floor 0.5, 15 m) gave near views 3x the sigma
-    they have (README, Results, "The bearings weighed as they err");
+    default is 2 degrees, no box term, and a mild rise with range (30 m); a box rule
+    (0.1 of the width, floor 0.5, 15 m) gives near views 3x the sigma
+    they have (docs/results-synthetic.md);
     outlier_gate in sigmas;
     range_sigma_frac: the range prior's sigma as a fraction of the range (0.3 suits the
     geo net's ranges, std about 17 % with a pull to the mean)."""

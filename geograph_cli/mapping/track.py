@@ -61,7 +61,7 @@ class TrackOptions:
     max_shift_sigmas: float = 4.0
 
 
-# The window of 5 cameras was chosen at GPS sigma 2 m (README, Results, "Track smoothing").
+# The window of 5 cameras was chosen at GPS sigma 2 m (docs/results-synthetic.md).
 REFERENCE_SIGMA_M = 2.0
 REFERENCE_WINDOW = 5
 

@@ -6,8 +6,8 @@ pyramid features, class logits and box deltas as torch tensors on the backend's 
 decoding, NMS and the anchor-cell features stay in the library, whatever ran the network.
 
 - ``torch``: the BN-folded network (``fuse_for_inference``) under ``torch.inference_mode``,
-  in channels-last memory on the CPU (393 -> 236 ms at 1024x512 in issue 17's probe on
-  this project's 2-core machine); always available.
+  in channels-last memory on the CPU (393 -> 236 ms a forward pass at 1024x512 on a
+  2-core CPU); always available.
 - ``onnxruntime`` and ``openvino``: the ONNX export of the same folded network
   (``export_onnx.cached_detector_onnx``), run with `threads` intra-op threads. ONNX
   Runtime uses its CUDA provider on a CUDA device when that provider is installed;
@@ -36,7 +36,7 @@ from .detector import DetectorOutput, EfficientDetNet, check_input, fuse_for_inf
 from .export_onnx import INPUT_NAME, cached_detector_onnx
 
 BACKENDS = ("auto", "torch", "onnxruntime", "openvino")
-# Fastest first on the CPU, measured by benchmarks/backends.py (README, Results).
+# Fastest first on the CPU, measured by benchmarks/backends.py (docs/map.md).
 FASTEST_FIRST = ("openvino", "onnxruntime", "torch")
 # What each backend imports: the runtime, and onnx, which torch's exporter writes with.
 _MODULES = {"onnxruntime": ("onnxruntime", "onnx"), "openvino": ("openvino", "onnx")}

@@ -83,7 +83,7 @@ class GeoGraphConfig:
     p = sigmoid(scale * logit + bias), fitted on the validation scenes after each epoch
     (training.calibration): the training graphs sample their negatives, so raw
     probabilities over a scene's full graph are too high, and the 0.5 threshold should
-    mean "more likely the same object than not" (README, the model);
+    mean "more likely the same object than not" (docs/design.md);
     geo_hidden / geo_scale_m: geo net width and the unit (metres) of its output and loss;
     cluster / edge_threshold: how inference turns edge scores into objects.
     """

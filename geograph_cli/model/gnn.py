@@ -51,7 +51,7 @@ class DenseGNN(nn.Module):
     residual: every layer after the first adds its output to its input
     (x <- x + dropout(relu(conv(x)))). Without it three plain ReLU layers at PyTorch's
     default init shrink the node embeddings several-fold, and the edge head trained on
-    frozen detector features linked nothing after 300 steps (README, Table 2).
+    frozen detector features linked nothing after 300 steps (docs/results-synthetic.md).
     """
 
     def __init__(self, in_dim: int, hidden_dim: int = 128, num_layers: int = 3,

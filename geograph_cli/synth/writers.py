@@ -1,4 +1,4 @@
-"""Writers for what `geograph synth` produces (the README's "Synthetic city" lists it).
+"""Writers for what `geograph synth` produces (docs/synth.md lists it).
 
 Panoramas: Pasadena VOC layout, one XML per image (with the real annotation tool's quirk
 of swapped width/height in <size>), split files whose every 4 lines are a scene.

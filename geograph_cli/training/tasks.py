@@ -125,7 +125,7 @@ class GeoGraphTask(_Task):
 
     Validated by detection mAP, re-ID mAP, clustering and geo error; the best checkpoint
     maximises det_cluster_mean, the mean of detection mAP and the clustering's pairwise F1
-    (README, "Design": why not re-ID mAP).
+    (docs/design.md: why not re-ID mAP).
     """
 
     model_kind = GEOGRAPH_KIND

@@ -1,4 +1,4 @@
-"""Issue 14: a seeded mutation fuzz over every reader of untrusted files.
+"""A seeded mutation fuzz over every reader of untrusted files.
 
 Seeds are the real files in ../shared/realdata (phones, action and 360 cameras, Street View
 bearings; skipped where the folder is absent) and the synth outputs (Pasadena VOC XML,

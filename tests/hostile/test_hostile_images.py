@@ -1,4 +1,4 @@
-"""Issue 14, item 3: image headers that claim too many pixels; decoder errors.
+"""Image headers that claim too many pixels; decoder errors.
 
 A header is judged before anything is decoded: over the pixel cap (--max-pixels, default
 100 Mpx) the image is skipped and counted; decode_image_rgb turns OpenCV's and Pillow's

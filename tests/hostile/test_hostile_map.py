@@ -1,4 +1,4 @@
-"""Issue 14, items 3, 9 and 11 for map: the guarded decode, the partial store, umask."""
+"""The guarded decode, the partial store, umask."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 14, item 11 (prepare's part): outputs get the user's umask, not mkdtemp's 0700."""
+"""Outputs get the user's umask, not mkdtemp's 0700."""
 
 from __future__ import annotations
 

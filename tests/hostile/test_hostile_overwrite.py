@@ -1,4 +1,4 @@
-"""Issue 14, item 6: --overwrite never loses a dataset; prepare's swap survives Ctrl-C."""
+"""--overwrite never loses a dataset; prepare's swap survives Ctrl-C."""
 
 from __future__ import annotations
 

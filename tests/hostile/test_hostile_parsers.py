@@ -1,4 +1,4 @@
-"""Issue 14, item 4: files on which a parser raised past the reader and stopped the run.
+"""Files on which a parser raised past the reader and stopped the run.
 
 Each crafted file is skipped and counted (or, where the value is optional, ignored) and
 the rest of the dataset is prepared; --strict stops with one line naming the file.

@@ -1,4 +1,4 @@
-"""Issue 14, item 1: paths from annotations and folder walks stay inside the dataset."""
+"""Paths from annotations and folder walks stay inside the dataset."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 14, item 2: scene pickles that crashed or stalled prepare.
+"""Scene pickles that crashed or stalled prepare.
 
 The crash and the expansion run `geograph prepare` in a subprocess with a time limit: a
 segfault must not take the test run with it, and a stall must fail, not hang.

@@ -1,4 +1,4 @@
-"""Issue 14, items 7, 8 and 11 for training: torn logs, class names, umask, deleted images."""
+"""Torn logs, class names, umask, deleted images."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Issue 14, item 5: values out of range are refused where they are read."""
+"""Values out of range are refused where they are read."""
 
 from __future__ import annotations
 

@@ -216,7 +216,7 @@ def map_command(
              "neighbours' (within 3 x --gps-sigma and 2 x --heading-sigma). For GPS errors "
              "of several metres on images not in drive order (no track to smooth): give "
              "them as --gps-sigma / --heading-sigma. On drives, track smoothing does "
-             "better (README, Results)."),
+             "better (docs/map.md)."),
     smooth_track: bool = typer.Option(
         True, "--smooth-track/--no-smooth-track",
         help="Smooth the GPS fixes along each drive (a straight line through every 5 "

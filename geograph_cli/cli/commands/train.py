@@ -117,7 +117,7 @@ def train(
     calibrate_edges: bool = typer.Option(
         False, "--calibrate-edges",
         help="Refit the GNN's edge probabilities on val (Platt scaling) at every validation; "
-             "see README: at the 0.5 threshold it can leave no edge."),
+             "see docs/train.md: at the 0.5 threshold it can leave no edge."),
     resume: bool = typer.Option(False, "--resume",
                                 help="Continue the run in --out with its own settings "
                                      "(--epochs, --max-steps, --minutes, --workers may change)."),

@@ -22,7 +22,7 @@ def view_command(
                              help="HTML page to write (default: MAP with .html)."),
     tiles: str = typer.Option(None, "--tiles",
                               help="Basemap: an XYZ tile URL template, zoom, x and y in "
-                                   "braces, as in README (default: none; the page then loads "
+                                   "braces, as in docs/view.md (default: none; the page then loads "
                                    "nothing from the network)."),
     attribution: str = typer.Option(None, "--attribution",
                                     help="Credit line of the basemap, shown as plain text "
