@@ -14,11 +14,12 @@ runs, from fixed seeds and step counts (no wall-time budget):
 4. the detector of 2 fine-tuned at 512x384 on the city of 3 and the real photos together,
    class 'tree' only (signs and poles are background to it), with the photometric
    augmentation on, for DETECTOR_STEPS steps;
-5. the association stage (GNN, edge head, geo net) on the frozen detector of 4 over the
-   city of 3, unaugmented (the detector's outputs are computed once and cached);
-6. the last checkpoint of 5 cast to fp16 without optimiser state, written to --dest, and
-   its card (street_trees.json): what it was trained on and its tree AP@0.5 on the real
-   test places (benchmarks/real_photos.py).
+5. the association stage (GNN, edge head, geo net) on the frozen last detector of 4 (its
+   val split is synthetic only, so its best.pt is the best on the synthetic city) over
+   the city of 3, unaugmented (the detector's outputs are computed once and cached);
+6. the best checkpoint of 5 (by validation group F1) cast to fp16 without optimiser
+   state, written to --dest, and its card (street_trees.json): what it was trained on
+   and its tree AP@0.5 on the real test places (benchmarks/real_photos.py).
 
 The shipped weights were trained with these steps, except that step 2's detector was the
 one trained before the photometric augmentation existed (the same command, then without
@@ -99,7 +100,8 @@ def main() -> None:
                          "--image-size", SIZE, "--scenes-per-batch", 2, "--epochs", 40,
                          "--max-steps", DETECTOR_STEPS, "--seed", 0, "--workers", 1),
         lambda: geograph("train", "--stage", "association", "--data", city_data, "--out",
-                         association, "--init-detector", detector, "--image-size", SIZE,
+                         association, "--init-detector", detector / "last.pt", "--image-size",
+                         SIZE,
                          "--scenes-per-batch", 2, "--epochs", ASSOCIATION_EPOCHS, "--seed", 0,
                          "--workers", 1, "--no-augment"),
         lambda: write_reference(association, args.dest, work),
@@ -109,15 +111,15 @@ def main() -> None:
 
 
 def write_reference(run: Path, dest: Path, work: Path) -> None:
-    """The run's last checkpoint as fp16 inference weights at dest, and its card."""
+    """The run's best checkpoint as fp16 inference weights at dest, and its card."""
     from geograph_cli.model.checkpoint import (
-        LAST_NAME,
         inference_checkpoint,
         load_checkpoint,
+        resolve_checkpoint,
         save_checkpoint,
     )
 
-    source = run / LAST_NAME
+    source = resolve_checkpoint(run)
     save_checkpoint(dest, inference_checkpoint(load_checkpoint(source)))
     print(f"wrote {dest} ({dest.stat().st_size / 1e6:.1f} MB) from {source}", file=sys.stderr)
     test_data = work / "real-data"
