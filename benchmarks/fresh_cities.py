@@ -21,6 +21,9 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import platform
+import shlex
 import subprocess
 import sys
 from dataclasses import replace
@@ -122,6 +125,19 @@ def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
     return data
 
 
+def commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def machine() -> dict:
+    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
+            "python": platform.python_version()}
+
+
 def random_names(images: MapImages) -> MapImages:
     """The images under random hexadecimal names (seeded by their number)."""
     rng = np.random.default_rng(len(images.ids))
@@ -140,6 +156,9 @@ def main() -> None:
     ap.add_argument("--ignore-unlabelled", action="store_true",
                     help="score with the trees the synth boxes without an id ignored (each "
                          "city's truth/objects.csv, as `geograph eval --ignore` does)")
+    ap.add_argument("--json", type=Path,
+                    help="also write the rows and means here (suite fresh_cities: the "
+                         "command, commit and machine with them), for render_results.py")
     ap.add_argument("--shuffle-names", action="store_true",
                     help="give the images random names (no drive order in them), so track "
                          "smoothing rebuilds the drives from the GPS")
@@ -159,6 +178,9 @@ def main() -> None:
             truth = with_ignored(truth, *read_ignore_positions(
                 args.work / name.split()[0] / "truth" / "objects.csv"))
         cities.append((name, detected, truth))
+    result: dict = {"suite": "fresh_cities", "command": shlex.join(sys.argv),
+                    "commit": commit(), "machine": machine(), "set": args.set,
+                    "model": str(args.model), "variants": {}}
     print("| variant | city | objects per true | P/R/F1 @2 m | P/R/F1 @4 m | AP@4 m | MAE m |")
     print("|---|---|---|---|---|---|---|")
     for vname, fields in variants.items():
@@ -169,16 +191,27 @@ def main() -> None:
             row = [m.objects_per_true, by[2.0].f1, by[4.0].f1, by[4.0].average_precision,
                    m.error.mean_m]
             rows.append(row)
+            result["variants"].setdefault(vname, {"cities": [], "means": {}})["cities"].append(
+                {"city": name, "objects_per_true": m.objects_per_true, "f1_2m": by[2.0].f1,
+                 "f1_4m": by[4.0].f1, "precision_4m": by[4.0].precision,
+                 "recall_4m": by[4.0].recall, "mae_m": m.error.mean_m})
             print(f"| {vname} | {name} | {m.objects_per_true:.2f} | "
                   f"{by[2.0].precision:.2f}/{by[2.0].recall:.2f}/{by[2.0].f1:.2f} | "
                   f"{by[4.0].precision:.2f}/{by[4.0].recall:.2f}/{by[4.0].f1:.2f} | "
                   f"{by[4.0].average_precision:.2f} | {m.error.mean_m:.2f} |", flush=True)
-        # The first six were the whole set until session 6: their mean stays comparable.
+        # The first six cities are the original set: their mean stays comparable.
         parts = [("first 6", rows[:6])] if args.set == "fresh" else []
         for label, part in (*parts, (f"all {len(rows)}", rows)):
             mean = np.mean(part, axis=0)
             print(f"| **{vname}** | mean of {label} | {mean[0]:.2f} | F1 {mean[1]:.3f} | "
                   f"F1 {mean[2]:.3f} | {mean[3]:.2f} | {mean[4]:.2f} |", flush=True)
+            result["variants"][vname]["means"][label] = {
+                "objects_per_true": float(mean[0]), "f1_2m": float(mean[1]),
+                "f1_4m": float(mean[2]), "ap_4m": float(mean[3]), "mae_m": float(mean[4])}
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1, allow_nan=False) + "\n")
+        print(f"wrote {args.json}", file=sys.stderr)
 
 
 if __name__ == "__main__":

@@ -4,8 +4,9 @@
 
 Every figure on the page comes from a result file, written by the benchmark named beside it
 with the command, the commit and the machine it ran on; nothing on the page is typed by hand.
-A docs page that shows a suite's table holds the markers ``<!-- results:SUITE -->`` and
-``<!-- /results -->``; what lies between them is replaced by the same table.
+A docs page that shows a result's table holds the markers ``<!-- results:NAME -->`` and
+``<!-- /results -->`` (NAME: the result file's name without .json); what lies between
+them is replaced by the same table.
 """
 
 from __future__ import annotations
@@ -62,17 +63,34 @@ def real_photos(result: dict) -> list[str]:
     return lines + _provenance(result)
 
 
-RENDERERS = {"real_photos": real_photos, "real_photos_lopo": real_photos}
+def fresh_cities(result: dict) -> list[str]:
+    lines = [f"## Maps of fresh synthetic cities, set `{result.get('set')}` "
+             "(`benchmarks/fresh_cities.py`)", "",
+             f"Model `{result.get('model')}`; each city mapped with `geograph map`'s defaults "
+             "and scored over all its images.", "",
+             "| variant | cities | objects per true tree | F1@2 m | F1@4 m | mean error m |",
+             "|---|---|---|---|---|---|"]
+    for name, variant in result.get("variants", {}).items():
+        for label, mean in variant["means"].items():
+            lines.append(f"| {name} | {label} | {_f(mean['objects_per_true'], 2)} | "
+                         f"{_f(mean['f1_2m'])} | {_f(mean['f1_4m'])} | "
+                         f"{_f(mean['mae_m'], 2)} |")
+    return [*lines, "", *_provenance(result)]
+
+
+RENDERERS = {"real_photos": real_photos, "real_photos_lopo": real_photos,
+             "fresh_cities": fresh_cities}
 
 
 def sections(results: Path) -> dict[str, list[str]]:
-    """Suite name -> its rendered lines, for every result file a renderer knows."""
+    """Result file name (without .json) -> its rendered lines, for every result file whose
+    suite a renderer knows."""
     out = {}
     for path in sorted(results.glob("*.json")):
         result = json.loads(path.read_text(encoding="utf-8"))
         renderer = RENDERERS.get(result.get("suite", ""))
         if renderer is not None:
-            out[result["suite"]] = renderer(result)
+            out[path.stem] = renderer(result)
     return out
 
 
