@@ -152,7 +152,8 @@ def test_map_progress_one_line_per_stage_off_a_terminal(cli, city, tmp_path) -> 
 def test_quiet_keeps_data_and_errors(cli, city, tmp_path) -> None:
     res = cli("map", city, "--model", _model(city), "-o", tmp_path / "q.gpkg", "-q", *LOW)
     assert res.code == 0 and res.stderr == "", res.stderr
-    assert "objects" in res.stdout  # the data stays
+    # The map is the data; its summary table is a report, which -q drops.
+    assert res.stdout == "" and (tmp_path / "q.gpkg").is_file()
     res = cli("map", city, "--model", _model(city), "-o", tmp_path / "q.gpkg", "-q")
     assert res.code == 2 and "--overwrite" in res.stderr  # errors still show under -q
     res = cli("group", city, "-q")

@@ -10,6 +10,8 @@ categorised by class, with the ``image_path`` field shown as a photo in the feat
 
 The QML is written by hand in the form QGIS 3 saves (each symbol layer with both the
 ``<Option>`` map of QGIS >= 3.26 and the ``<prop>`` list that older versions read).
+``score_bin`` puts a score in the bins the graduated style draws, so a map's other
+formats (KML) colour its features as QGIS does.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from collections.abc import Sequence
 from datetime import datetime, timezone
 from xml.sax.saxutils import quoteattr
 
+import numpy as np
 import pandas as pd
 
 # Okabe-Ito (colour-blind safe), as RGB: one colour per class, in class order.
@@ -78,6 +81,15 @@ def _document(renderer: str, fields: str = "") -> str:
     return ("<!DOCTYPE qgis PUBLIC 'http://mrcc.com/qgis.dtd' 'SYSTEM'>\n"
             '<qgis version="3.28.0" styleCategories="Symbology|Fields|Forms">'
             f"{renderer}{fields}</qgis>")
+
+
+def score_bin(scores: object) -> np.ndarray:
+    """The SCORE_BINS bin (0 to 4) of each score (N,), as QGIS's graduated renderer picks
+    it: the first range holding the value, so an edge (0.2) falls in the lower bin; under
+    0 or over 1 in the end bins; -1 for a missing score (NaN)."""
+    values = np.asarray(scores, dtype=float).reshape(-1)
+    bins = np.searchsorted(np.asarray(SCORE_BINS[1:-1]), values, side="left")
+    return np.where(np.isnan(values), -1, bins).astype(np.int64)
 
 
 def graduated_qml(field: str = "score") -> str:

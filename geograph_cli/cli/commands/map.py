@@ -2,12 +2,18 @@
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import os
+import shutil
+import sys
+import tempfile
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import typer
 
-from geograph_cli.cli.console import detail, info, stdout, warn
+from geograph_cli.cli.console import detail, info, quiet, stderr, stdout, warn
 from geograph_cli.cli.invocation import command_line
 from geograph_cli.cli.options import (
     AmpOption,
@@ -24,7 +30,11 @@ from geograph_cli.cli.tables import map_summary_table, print_table, rank_summary
 from geograph_cli.cli.validate import existing_path, fraction, positive
 from geograph_cli.errors import RunError, UsageError
 
+if TYPE_CHECKING:
+    from geograph_cli.mapping.options import MapOptions
+
 MAX_REPEATED_WARNINGS = 20
+STDOUT = "-"  # --out -: the objects layer as GeoJSON on stdout
 
 
 class _Warnings:
@@ -98,16 +108,56 @@ def _validate(out: Path, batch_size: int, workers: int, score_thr: float,
         raise UsageError(f"--join-radius must not be negative (got {join_radius})")
     from geograph_cli.export.vector import check_suffix
 
-    check_suffix(out, "--out")
+    if str(out) != STDOUT:
+        check_suffix(out, "--out")
+
+
+def _check_stream(all_layers: bool, viz: Path | None, resume: bool) -> None:
+    """--out - writes one GeoJSON to stdout: what needs files or a second output is refused."""
+    from geograph_cli.runtime import DistributedContext
+
+    for given, option in ((all_layers, "--all-layers"), (viz is not None, "--viz"),
+                          (resume, "--resume")):
+        if given:
+            raise UsageError(f"--out - writes the objects layer to stdout: {option} needs a "
+                             "map file (-o trees.gpkg)")
+    if DistributedContext.from_env().world_size > 1:
+        raise UsageError("--out - writes the objects layer to stdout: under torchrun every "
+                         "process has its own stdout; give a map file (-o trees.gpkg)")
+
+
+@contextmanager
+def _stdout_target() -> Iterator[Path]:
+    """A GeoJSON path in a fresh temporary folder (the partial results beside it), removed
+    afterwards; the map written there is copied to stdout by _send_to_stdout."""
+    folder = Path(tempfile.mkdtemp(prefix="geograph-map-"))
+    try:
+        yield folder / "map.geojson"
+    finally:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def _send_to_stdout(path: Path) -> None:
+    """The file's bytes on stdout (GeoJSON is UTF-8, whatever the terminal's encoding)."""
+    sys.stdout.flush()
+    try:
+        with path.open("rb") as src:
+            shutil.copyfileobj(src, sys.stdout.buffer)
+        sys.stdout.buffer.flush()
+    except BrokenPipeError:
+        # The reader is gone (| head): nothing more can reach it, not even at exit.
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())
+        raise RunError("--out -: stdout was closed before the whole map was written") from None
 
 
 def _check_targets(out: Path, all_layers: bool, overwrite: bool, resume: bool) -> None:
     """Existing outputs without --overwrite, or partial results without --resume: exit 2."""
-    from geograph_cli.export.vector import layer_paths
+    from geograph_cli.export.vector import output_files
     from geograph_cli.mapping.store import holds_interrupted_run, partial_dir
 
     names = ["objects", "detections", "cameras", "rays"]
-    for target in sorted(set(layer_paths(out, names, all_layers).values())):
+    for target in output_files(out, names, all_layers):
         if target.is_dir():
             raise UsageError(f"--out {target} is a folder, not a file")
         if target.exists() and not overwrite:
@@ -133,7 +183,8 @@ def map_command(
                                     "geometry alone."),
     out: Path = typer.Option(Path("map.gpkg"), "--out", "-o",
                              help="Map file: .gpkg (every layer), or .geojson, .fgb, .csv or "
-                                  ".kml (objects; --all-layers: a file per layer)."),
+                                  ".kml (objects; --all-layers: a file per layer). '-': the "
+                                  "objects as GeoJSON on stdout."),
     device: DeviceOption = "auto",
     amp: AmpOption = False,
     backend: Backend = typer.Option(
@@ -261,7 +312,11 @@ def map_command(
     existing_path("SRC", src)
     if max_pixels <= 0:
         raise UsageError(f"--max-pixels must be positive (got {max_pixels})")
-    _check_targets(out, all_layers, overwrite, resume)
+    streaming = str(out) == STDOUT
+    if streaming:
+        _check_stream(all_layers, viz, resume)
+    else:
+        _check_targets(out, all_layers, overwrite, resume)
     if threads is not None:
         positive("--threads", threads)
 
@@ -273,9 +328,6 @@ def map_command(
         model = choice.path
 
     from geograph_cli.mapping import options as map_options
-    from geograph_cli.mapping.distributed import launched_map_run
-    from geograph_cli.mapping.run import MapProgress
-    from geograph_cli.mapping.store import partial_dir
 
     options = map_options.MapOptions(
         batch_size=batch_size, workers=workers, score_thr=score_thr, edge_thr=edge_thr,
@@ -301,6 +353,23 @@ def map_command(
     if register and why_unused is not None:
         info(f"--register: no effect with {why_unused} (it moves the cameras that window "
              "association scores geometry on)")
+    if not streaming:
+        _map_and_report(src, model, out, options, viz, shown_as=None)
+        return
+    with _stdout_target() as target:
+        _map_and_report(src, model, target, options, viz, shown_as="stdout")
+        _send_to_stdout(target)
+
+
+def _map_and_report(src: Path, model: Path, out: Path, options: MapOptions, viz: Path | None,
+                    shown_as: str | None) -> None:
+    """The run with its progress on stderr, then its summary. shown_as: the name messages
+    give OUT when it is a stand-in (stdout's temporary file): no partial results are
+    offered for --resume then, and the summary goes to stderr."""
+    from geograph_cli.mapping.distributed import launched_map_run
+    from geograph_cli.mapping.run import MapProgress
+    from geograph_cli.mapping.store import partial_dir
+
     warnings = _Warnings()
     stages = Stages()
 
@@ -311,7 +380,8 @@ def map_command(
             stages.start(stage, total)
 
         def end(self, stage: str, summary: str) -> None:
-            stages.finish(summary)
+            stages.finish(summary if shown_as is None else summary.replace(str(out),
+                                                                           shown_as))
 
         def start(self, total: int, done: int) -> None:
             stages.start("detect", total, unit="img", done=done)
@@ -329,9 +399,15 @@ def map_command(
         run = launched_map_run(src, model, out, options, Shown())  # torchrun: ranks
     except KeyboardInterrupt:
         stages.close()
-        warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with --resume")
+        if shown_as is not None:
+            warn("interrupted: no map was written")
+        else:
+            warn(f"interrupted: what was done is kept in {partial_dir(out)}; continue with "
+                 "--resume")
         raise typer.Exit(130) from None
     except RunError as exc:
+        if shown_as is not None:
+            raise RunError(str(exc).replace(str(out), shown_as)) from exc
         from geograph_cli.files import WRITE_FAILED
         from geograph_cli.mapping.store import holds_interrupted_run
 
@@ -350,7 +426,15 @@ def map_command(
     if run.viz_count is not None:
         info(f"wrote {run.viz_count} scene picture(s) to {viz}")
     detail("seconds per stage: " + ", ".join(f"{k} {v:.2f}" for k, v in run.stats.seconds.items()))
-    stdout.print(map_summary_table(run.stats, run.written))
+    # The summary is a report for a person, not the map: -q drops it, and with the map on
+    # stdout it goes to stderr.
+    if quiet():
+        return
+    written = run.written if shown_as is None else [Path(shown_as)]
+    if shown_as is not None:
+        stderr.print(map_summary_table(run.stats, written))
+        return
+    stdout.print(map_summary_table(run.stats, written))
     if run.ranks:
         print_table(rank_summary_table(run.ranks))
 
