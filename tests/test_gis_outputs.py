@@ -308,6 +308,16 @@ def test_gpkg_describes_every_column_of_every_layer(quiet_gpkg) -> None:
     assert sorted(n for n, g in pyogrio.list_layers(path) if g is not None) == sorted(LAYERS)
 
 
+def test_layers_without_descriptions_leave_gpkg_data_columns_out(tmp_path: Path) -> None:
+    # The builders also make triangulate's layers, whose score is not the evidence score.
+    layer = objects_layer(np.array([1.0]), np.array([2.0]), np.array([3.5]), np.array([3]),
+                          np.array([1.0]))
+    write_layers(tmp_path / "t.gpkg", {"objects": layer})
+    with contextlib.closing(sqlite3.connect(tmp_path / "t.gpkg")) as db:
+        tables = {row[0] for row in db.execute("SELECT name FROM sqlite_master")}
+    assert "gpkg_data_columns" not in tables
+
+
 def test_descriptions_cover_every_layer_column() -> None:
     for layer, columns in LAYER_COLUMNS.items():
         assert set(columns) <= set(COLUMN_DESCRIPTIONS[layer]), layer

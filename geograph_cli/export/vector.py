@@ -10,8 +10,9 @@ What GIS tools read beside the features:
 
 - every layer keeps its geometry type (``LAYER_GEOMETRY``) when it has no features, in the
   formats that declare one (GeoPackage, FlatGeobuf, CSV through its ``.csvt``);
-- a GeoPackage describes every column of ours in ``gpkg_data_columns`` (the GeoPackage
-  schema extension; ``COLUMN_DESCRIPTIONS``, with units), which GDAL reads as field
+- a GeoPackage describes the columns of a layer that carries descriptions
+  (``frame.attrs[DESCRIPTIONS_ATTR]``; the map's: ``COLUMN_DESCRIPTIONS``, with units) in
+  ``gpkg_data_columns`` (the GeoPackage schema extension), which GDAL reads as field
   aliases and comments;
 - a CSV has ``lat`` and ``lon`` columns (degrees) then the attributes then ``geometry``
   (WKT, ``POINT (lon lat)``) for a point layer, the attributes then ``geometry`` for any
@@ -189,7 +190,9 @@ def write_layers(path: Path, layers: Mapping[str, gpd.GeoDataFrame], overwrite: 
                 except _WRITE_ERRORS as exc:
                     raise RunError(f"table {name!r}: {write_failure(path, exc)}") from exc
             try:
-                describe_columns(staging / path.name, written)
+                describe_columns(staging / path.name, {
+                    name: (frame, layers[name].attrs.get(DESCRIPTIONS_ATTR))
+                    for name, frame in written.items()})
             except _WRITE_ERRORS as exc:
                 raise RunError(f"gpkg_data_columns: {write_failure(path, exc)}") from exc
         for target, tmp in staged.items():
@@ -642,6 +645,9 @@ LAYER_GEOMETRY = {"objects": "Point", "detections": "Point", "cameras": "Point",
 # layer -> column -> (name, description): every column the map's layers have (the
 # builders' above and the extra ones of mapping.layers), for a GeoPackage's
 # gpkg_data_columns. The name is the field's alias in GIS tools; units in the description.
+# A layer carries its own in frame.attrs[DESCRIPTIONS_ATTR] (mapping.layers sets the map's):
+# the builders also make triangulate's layers, whose score means something else.
+DESCRIPTIONS_ATTR = "column_descriptions"
 _IMAGE = ("Image", "Image id: the photo's path relative to the mapped folder or DATA")
 COLUMN_DESCRIPTIONS: dict[str, dict[str, tuple[str, str]]] = {
     "objects": {
@@ -712,14 +718,17 @@ CREATE TABLE IF NOT EXISTS gpkg_data_column_constraints (constraint_name TEXT NO
 """
 
 
-def describe_columns(gpkg: Path, layers: Mapping[str, gpd.GeoDataFrame]) -> int:
+def describe_columns(gpkg: Path, layers: Mapping[str, tuple[gpd.GeoDataFrame,
+                                                              Mapping[str, tuple[str, str]]
+                                                              | None]]) -> int:
     """Rows in the GeoPackage's gpkg_data_columns (and the gpkg_schema extension's rows in
-    gpkg_extensions) for each layer's columns that COLUMN_DESCRIPTIONS describes; the
-    number of columns described (0: the file is left as it was)."""
-    rows = [(name, column, *COLUMN_DESCRIPTIONS[name][column])
-            for name, frame in layers.items() if name in COLUMN_DESCRIPTIONS
+    gpkg_extensions) for the columns each layer's descriptions (column -> (name,
+    description), or None) describe; the number of columns described (0: the file is
+    left as it was)."""
+    rows = [(name, column, *described[column])
+            for name, (frame, described) in layers.items() if described
             for column in frame.columns
-            if column != frame.geometry.name and column in COLUMN_DESCRIPTIONS[name]]
+            if column != frame.geometry.name and column in described]
     if not rows:
         return 0
     with contextlib.closing(sqlite3.connect(gpkg)) as db, db:

@@ -11,8 +11,11 @@ from geograph_cli.mapping.result import MapResult
 
 
 def map_layers(result: MapResult) -> dict[str, Any]:
-    """The objects, detections, cameras and rays layers (GeoDataFrames, EPSG:4326)."""
+    """The objects, detections, cameras and rays layers (GeoDataFrames, EPSG:4326), each
+    carrying its column descriptions (export.vector.DESCRIPTIONS_ATTR)."""
     from geograph_cli.export.vector import (
+        COLUMN_DESCRIPTIONS,
+        DESCRIPTIONS_ATTR,
         cameras_layer,
         detections_layer,
         objects_layer,
@@ -71,4 +74,7 @@ def map_layers(result: MapResult) -> dict[str, Any]:
                       {"image": np.array([images.ids[i] for i in table.image[has_obj]],
                                          dtype=object),
                        "bearing_deg": result.places.bearing_deg[has_obj]})
-    return {"objects": objects, "detections": detections, "cameras": cameras, "rays": rays}
+    layers = {"objects": objects, "detections": detections, "cameras": cameras, "rays": rays}
+    for name, layer in layers.items():  # what a GeoPackage's gpkg_data_columns says of them
+        layer.attrs[DESCRIPTIONS_ATTR] = COLUMN_DESCRIPTIONS[name]
+    return layers
