@@ -46,7 +46,8 @@ REAL = ROOT / "datasets" / "real"
 RESULTS = ROOT / "benchmarks" / "results" / "real_photos.json"
 
 
-def score_model(model: Path, data: Path, split: str, cls: str, score_thr: float) -> dict:
+def score_model(model: Path, data: Path, split: str, cls: str, score_thr: float,
+                label: str | None = None) -> dict:
     """AP@0.5, AP@[.5:.95] and recall by box height (model-input pixels) of one class."""
     started = time.perf_counter()
     done = evaluate_run(model, data, split, warn=lambda _: None)
@@ -60,7 +61,7 @@ def score_model(model: Path, data: Path, split: str, cls: str, score_thr: float)
     edges = [f"{lo:g}-{hi:g}" for lo, hi in zip(SIZE_EDGES_PX[:-1], SIZE_EDGES_PX[1:],
                                                   strict=True)]
     return {
-        "model": str(model), "split": split, "class": cls,
+        "model": label or str(model), "path": str(model), "split": split, "class": cls,
         "images": done.runs["ours"].n_views,
         "ap50": summary.get(f"det_ap_{cls}", float("nan")),
         "ap50_95_all_classes": summary.get("det_map_50_95", float("nan")),
@@ -148,7 +149,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--data", type=Path, help="a prepared real set (geograph prepare)")
     ap.add_argument("--split", default="test")
-    ap.add_argument("--model", type=Path, action="append", default=[])
+    ap.add_argument("--model", action="append", default=[],
+                    help="a run, a .pt or 'reference'; NAME=PATH names its row")
     ap.add_argument("--class", dest="cls", default="tree")
     ap.add_argument("--score-thr", type=float, default=0.3,
                     help="score at which recall by size is counted")
@@ -181,8 +183,9 @@ def main() -> None:
     else:
         if args.data is None or not args.model:
             ap.error("give --data DATA and at least one --model")
-        result["models"] = [score_model(m, args.data, args.split, args.cls, args.score_thr)
-                            for m in args.model]
+        named = [m.split("=", 1) if "=" in m else (None, m) for m in args.model]
+        result["models"] = [score_model(Path(path), args.data, args.split, args.cls,
+                                        args.score_thr, label) for label, path in named]
         print_rows(result["models"])
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=1, allow_nan=False, default=str) + "\n")

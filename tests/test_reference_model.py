@@ -27,7 +27,7 @@ def test_the_reference_model_ships_small_in_fp16_and_loads() -> None:
     loaded = load_model(REFERENCE_MODEL, torch.device("cpu"), require="geograph")
     # Loading casts back to the model's float32.
     assert all(p.dtype == torch.float32 for p in loaded.model.parameters())
-    assert tuple(loaded.config.detector.image_size) == (256, 512)
+    assert tuple(loaded.config.detector.image_size) == (384, 512)
 
 
 def test_inference_checkpoint_halves_floats_and_keeps_the_rest(tmp_path) -> None:

@@ -43,8 +43,9 @@ DEFAULT_DEST = ROOT / "geograph_cli" / "model" / "reference" / "street_trees.pt"
 REAL = ROOT / "datasets" / "real"
 SYNTH_SIZE = "512x256"
 SIZE = "512x384"
-DETECTOR_STEPS = 192
-ASSOCIATION_EPOCHS = 25
+DETECTOR_STEPS = 527
+PLACE_NAMES = {"lege": "Lège (France)", "lund": "Lund (Sweden)"}  # for the card
+ASSOCIATION_EPOCHS = 43
 
 
 def geograph(*args: object) -> None:
@@ -141,7 +142,7 @@ def write_card(dest: Path, scored: dict) -> None:
                       "Saint-Grégoire and Portland and a synthetic city",
         "real_test_ap50": round(float(scored["ap50"]), 3),
         "real_test_images": int(scored["images"]),
-        "real_test_places": " and ".join(p.replace("_", " ").title() for p in test_places),
+        "real_test_places": " and ".join(PLACE_NAMES.get(p, p) for p in test_places),
         "input_size": SIZE,
         "built_by": "tools/reference_model.py",
     }
