@@ -180,7 +180,8 @@ def main() -> None:
         cities.append((name, detected, truth))
     result: dict = {"suite": "fresh_cities", "command": shlex.join(sys.argv),
                     "commit": commit(), "machine": machine(), "set": args.set,
-                    "model": str(args.model), "variants": {}}
+                    "model": ("the packaged model" if args.model == REFERENCE_MODEL
+                              else str(args.model)), "variants": {}}
     print("| variant | city | objects per true | P/R/F1 @2 m | P/R/F1 @4 m | AP@4 m | MAE m |")
     print("|---|---|---|---|---|---|---|")
     for vname, fields in variants.items():

@@ -66,8 +66,8 @@ def real_photos(result: dict) -> list[str]:
 def fresh_cities(result: dict) -> list[str]:
     lines = [f"## Maps of fresh synthetic cities, set `{result.get('set')}` "
              "(`benchmarks/fresh_cities.py`)", "",
-             f"Model `{result.get('model')}`; each city mapped with `geograph map`'s defaults "
-             "and scored over all its images.", "",
+             f"Model: {result.get('model')}; each city mapped with `geograph map`'s defaults "
+             "(and each variant's changes) and scored over all its images.", "",
              "| variant | cities | objects per true tree | F1@2 m | F1@4 m | mean error m |",
              "|---|---|---|---|---|---|"]
     for name, variant in result.get("variants", {}).items():

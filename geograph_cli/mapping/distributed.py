@@ -213,10 +213,11 @@ class _Ranks:
         self.group = None if dist.get_backend() == "gloo" else dist.new_group(backend="gloo")
 
     def _raise_own(self, error: BaseException) -> None:
-        """Raise this rank's failure: a file system error as a RunError naming the rank,
-        anything else as it is (a GeoGraphError is a user's problem, the rest a bug that
-        keeps its traceback)."""
-        if isinstance(error, OSError):
+        """Raise this rank's failure naming the rank: a file system error or a RunError
+        (the store's one line for an output it could not write) as a RunError, anything
+        else as it is (a user's DataError or UsageError, or a bug that keeps its
+        traceback)."""
+        if isinstance(error, OSError | RunError):
             raise RunError(f"rank {self.rank}: {error}") from error
         raise error
 

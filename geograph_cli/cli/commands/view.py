@@ -5,7 +5,6 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.markup import escape
 
 from geograph_cli.cli.console import info, warn
 from geograph_cli.cli.validate import existing_path, output_file
@@ -58,12 +57,12 @@ def view_command(
 
     check_suffix(map_file, "MAP")
     check_tiles(tiles)
-    # Messages name files and values from the map: shown as they are, never as markup.
+    # Messages name files and values from the map: info and warn show them as text.
     result = view_map(map_file, out, ViewOptions(tiles=tiles, attribution=attribution,
                                                  thumbnails=thumbnails, images=images),
-                      lambda message: warn(escape(message)))
-    info(escape(f"wrote {result.path}: {result.objects} objects, {result.cameras} cameras, "
-                f"{result.rays} rays, {result.thumbnails} image crops"))
+                      warn)
+    info(f"wrote {result.path}: {result.objects} objects, {result.cameras} cameras, "
+         f"{result.rays} rays, {result.thumbnails} image crops")
 
 
 def register(app: typer.Typer) -> None:
