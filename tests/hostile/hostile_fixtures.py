@@ -117,3 +117,21 @@ def coco_folder(root: Path, doc: dict[str, Any], text: str | None = None) -> Pat
 
 def dumps(doc: Any) -> str:
     return json.dumps(doc)
+
+
+def tiny_city_with_random_model(root: Path) -> Path:
+    """root/data: a prepared city of 8 panoramas (256x128, seed 3, every image in train),
+    with an untrained tiny model at root/random.pt."""
+    import pytest
+    from map_fixtures import save_tiny_checkpoint, tiny_model
+
+    from geograph_cli.cli.main import run
+
+    for args in (["synth", root / "world", "--cameras", "8", "--width", "256", "--height",
+                  "128", "--seed", "3", "--val-fraction", "0", "--test-fraction", "0"],
+                 ["prepare", root / "world", "--out", root / "data"]):
+        with pytest.raises(SystemExit) as exit_info:
+            run([str(a) for a in args])
+        assert exit_info.value.code in (0, None)
+    save_tiny_checkpoint(root / "random.pt", tiny_model(), ["tree"])
+    return root / "data"

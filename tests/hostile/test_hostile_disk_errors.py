@@ -16,8 +16,13 @@ from pathlib import Path
 import numpy as np
 import pyogrio.errors
 import pytest
-from hostile_fixtures import VocImage, assert_one_line, hidden_leftovers, make_voc
-from map_fixtures import save_tiny_checkpoint, tiny_model
+from hostile_fixtures import (
+    VocImage,
+    assert_one_line,
+    hidden_leftovers,
+    make_voc,
+    tiny_city_with_random_model,
+)
 
 from geograph_cli import files as files_module
 from geograph_cli.data import index as index_module
@@ -42,17 +47,7 @@ def _enospc(*_args: object, **_kwargs: object) -> None:
 @pytest.fixture(scope="module")
 def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A prepared city of 8 panoramas with a random model beside it."""
-    from geograph_cli.cli.main import run
-
-    root = tmp_path_factory.mktemp("disk-errors")
-    for args in (["synth", root / "world", "--cameras", "8", "--width", "256", "--height",
-                  "128", "--seed", "3", "--val-fraction", "0", "--test-fraction", "0"],
-                 ["prepare", root / "world", "--out", root / "data"]):
-        with pytest.raises(SystemExit) as exit_info:
-            run([str(a) for a in args])
-        assert exit_info.value.code in (0, None)
-    save_tiny_checkpoint(root / "random.pt", tiny_model(), ["tree"])
-    return root / "data"
+    return tiny_city_with_random_model(tmp_path_factory.mktemp("disk-errors"))
 
 
 def _map(cli, data: Path, out: Path, *extra: str):

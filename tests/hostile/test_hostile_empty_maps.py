@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyogrio
 import pytest
-from map_fixtures import save_tiny_checkpoint, tiny_model
+from hostile_fixtures import tiny_city_with_random_model
 
 import geograph_cli.mapping.run as map_run
 from geograph_cli.mapping.evidence import class_score_cuts, drop_objects, score_by_evidence
@@ -24,17 +24,7 @@ pytestmark = pytest.mark.usefixtures("one_torch_thread_module")
 @pytest.fixture(scope="module")
 def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A prepared city of 8 panoramas with a random model beside it."""
-    from geograph_cli.cli.main import run
-
-    root = tmp_path_factory.mktemp("empty-maps")
-    for args in (["synth", root / "world", "--cameras", "8", "--width", "256", "--height",
-                  "128", "--seed", "3", "--val-fraction", "0", "--test-fraction", "0"],
-                 ["prepare", root / "world", "--out", root / "data"]):
-        with pytest.raises(SystemExit) as exit_info:
-            run([str(a) for a in args])
-        assert exit_info.value.code in (0, None)
-    save_tiny_checkpoint(root / "random.pt", tiny_model(), ["tree"])
-    return root / "data"
+    return tiny_city_with_random_model(tmp_path_factory.mktemp("empty-maps"))
 
 
 def _map(cli, data: Path, out: Path, *extra: str):

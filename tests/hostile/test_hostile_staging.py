@@ -11,8 +11,13 @@ import sys
 from pathlib import Path
 
 import pytest
-from hostile_fixtures import VocImage, assert_one_line, hidden_leftovers, make_voc
-from map_fixtures import save_tiny_checkpoint, tiny_model
+from hostile_fixtures import (
+    VocImage,
+    assert_one_line,
+    hidden_leftovers,
+    make_voc,
+    tiny_city_with_random_model,
+)
 from test_triangulate_cli import write_synthetic
 
 from geograph_cli.export.jsonfile import write_json
@@ -46,17 +51,7 @@ run(sys.argv[1:])
 @pytest.fixture(scope="module")
 def city(tmp_path_factory: pytest.TempPathFactory) -> Path:
     """A prepared city of 8 panoramas with a random model beside it."""
-    from geograph_cli.cli.main import run
-
-    root = tmp_path_factory.mktemp("staging")
-    for args in (["synth", root / "world", "--cameras", "8", "--width", "256", "--height",
-                  "128", "--seed", "3", "--val-fraction", "0", "--test-fraction", "0"],
-                 ["prepare", root / "world", "--out", root / "data"]):
-        with pytest.raises(SystemExit) as exit_info:
-            run([str(a) for a in args])
-        assert exit_info.value.code in (0, None)
-    save_tiny_checkpoint(root / "random.pt", tiny_model(), ["tree"])
-    return root / "data"
+    return tiny_city_with_random_model(tmp_path_factory.mktemp("staging"))
 
 
 def _dead_pid() -> int:
