@@ -5,11 +5,11 @@ set of cities made by ``geograph synth`` with other seeds and settings than the 
 city (the reference model learnt on seed 13's). Each city is made and prepared once under
 --work (with the CLI, as a user would), detected once (cached), then mapped per variant
 from the same detections (map_sweep.py) and scored like ``geograph eval --haversine`` over
-all its images. Means are printed over the first six cities (the set of sessions 5 and
-before) and over all eleven. Not a test; run:
+all its images. Means are printed over the first six cities (the original set) and over
+all eleven. Not a test; run:
 
     python benchmarks/fresh_cities.py --work /tmp/fresh \\
-        --variants '{"today": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
+        --variants '{"defaults": {}, "one round, 0.5": {"association_rounds": 1, "edge_thr": 0.5}}'
 
 A variant is a JSON object of MapOptions fields. `--set noisy` maps four cities at GPS
 4-5 m / 4-5 degrees instead (for `--register`), `--set noisy2` four more at 4-6 m and
@@ -53,7 +53,7 @@ CITIES = {
                                     "--seed", "51", "--density", "1.3"],
     "s63 (gps 5, heading 5, held out)": ["--cameras", "64", "--seed", "63", "--gps-noise",
                                          "5", "--heading-noise", "5"],
-    # Made in session 6, after every default was set: other image sizes, densities, noise.
+    # Made after every default was set: other image sizes, densities, noise.
     "c101 (2048x1024, held out)": ["--cameras", "48", "--width", "2048", "--height", "1024",
                                    "--seed", "101"],
     "c102 (density 2, held out)": ["--cameras", "48", "--width", "1024", "--height", "512",
@@ -80,7 +80,7 @@ NOISY_CITIES = {
 }
 
 _SMALL = ["--width", "1024", "--height", "512"]
-# Made in session 7 after registration followed --gps-sigma, to check that rule and the
+# Made after registration followed --gps-sigma, to check that rule and the
 # refinement's GPS hint on cities none of it was chosen on: `--set noisy2` (GPS 4-6 m) and
 # `--set check` (the other eight, GPS 1.5-3 m).
 NOISY2_CITIES = {
@@ -152,7 +152,7 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--set", choices=tuple(CITY_SETS), default="fresh",
                     help="fresh: the eleven cities; noisy: four at GPS 4-5 m; noisy2: four "
-                         "more at 4-6 m; check: eight at 1.5-3 m (the last two: session 7)")
+                         "more at 4-6 m; check: eight at 1.5-3 m")
     ap.add_argument("--ignore-unlabelled", action="store_true",
                     help="score with the trees the synth boxes without an id ignored (each "
                          "city's truth/objects.csv, as `geograph eval --ignore` does)")

@@ -1,16 +1,16 @@
-"""Where the map's error comes from: today's map beside two oracles, on the same detections.
+"""Where the map's error comes from: the default map beside two oracles, on the same detections.
 
 Each city of ``fresh_cities.py`` is detected once (cached under --work) and mapped three
 ways, all with the same detector output, fusion, refinement and scoring:
 
-- *today*: the defaults;
+- *defaults*: the defaults;
 - *true poses for association*: the association's geometry is scored on every view's
   place moved to its camera's true pose (``truth/cameras.csv``), the GNN's scores as
   usual, one round; everything after association (fusion, refinement from the GPS poses)
-  as today;
+  as by default;
 - *true association*: every detection matched to an annotated box (IoU >= 0.5) is one
   object with the other views of its tree, the rest are left alone (dropped by
-  ``--min-views``); then fusion and refinement as today;
+  ``--min-views``); then fusion and refinement as by default;
 - *true poses*: the whole map made on the cameras' true positions and headings (priors of
   5 cm and 0.05 degrees, no track smoothing): what the detector's views give where the
   poses are known;
@@ -178,7 +178,7 @@ def city_rows(work: Path, name: str, synth_args: list[str], model: Path
                     heading_deg=true_heading)
     exact = {"gps_sigma_m": 0.05, "heading_sigma_deg": 0.05, "smooth_track": False}
     variants = {
-        "today": ({}, None, images),
+        "defaults": ({}, None, images),
         "true poses for association": ({"edges": "gnn"}, on_true_poses, images),
         "true association": ({"edges": "gnn"}, tree_scorer, images),
         "true poses": (exact, None, posed),

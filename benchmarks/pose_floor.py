@@ -39,7 +39,7 @@ from geograph_cli.mapping.refine import RefineOptions, bearing_sigmas_deg
 from geograph_cli.model.reference import REFERENCE_MODEL
 
 RANGE_BINS_M = (0.0, 10.0, 20.0, 30.0, 50.0)
-# The bearing sigma rule of sessions 3-10: a tenth of the box's angular width, at least
+# A box-width bearing sigma rule: a tenth of the box's angular width, at least
 # 0.5 degrees, times 1 + range / 15 m.
 BOX_RULE = RefineOptions(bearing_floor_deg=0.5, bearing_box_frac=0.1, bearing_range_m=15.0)
 
@@ -122,7 +122,7 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     print("| city | views | bearing error: median abs / robust sd (°) | refinement's σ, "
-          "median: today / box rule (°) | range ratio: median / robust sd "
+          "median: default / box rule (°) | range ratio: median / robust sd "
           "| bound: RMS / mean (m), trees |")
     print("|---|---|---|---|---|---|")
     every: list[dict] = []
@@ -143,7 +143,7 @@ def main() -> None:
           f"{b[at2, 2].mean():.2f} m on the {int(at2.sum())} cities at GPS 2 m, "
           f"{b[:, 2].mean():.2f} m on all {len(b)}")
     print("\n| true range | views | bearing error: median abs / robust sd / median (°) | "
-          "refinement's σ, median: today / box rule (°) | range ratio: median / robust sd |")
+          "refinement's σ, median: default / box rule (°) | range ratio: median / robust sd |")
     print("|---|---|---|---|---|")
     e = np.concatenate([v["bearing_error"] for v in every])
     s = np.concatenate([v["sigma"] for v in every])
