@@ -21,8 +21,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -32,6 +30,7 @@ from pathlib import Path
 import numpy as np
 import torch
 from map_sweep import detect_once, map_variant, score_objects
+from provenance import commit, machine
 
 from geograph_cli.data.index import PreparedDataset
 from geograph_cli.evaluation.map import read_ignore_positions, truth_objects, with_ignored
@@ -123,19 +122,6 @@ def prepared_city(work: Path, name: str, synth_args: list[str]) -> Path:
         subprocess.run([*cli, "prepare", str(raw), "--out", str(data), "-q"], check=True,
                        stdout=subprocess.DEVNULL)
     return data
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True,
-                              text=True, check=True, cwd=Path(__file__).parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version()}
 
 
 def random_names(images: MapImages) -> MapImages:

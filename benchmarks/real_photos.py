@@ -28,8 +28,6 @@ from __future__ import annotations
 import argparse
 import csv
 import json
-import os
-import platform
 import shlex
 import subprocess
 import sys
@@ -37,6 +35,7 @@ import time
 from pathlib import Path
 
 import numpy as np
+from provenance import commit, machine
 
 from geograph_cli.evaluation.run import evaluate_run
 from geograph_cli.metrics.detection import SIZE_EDGES_PX, recall_by_size
@@ -119,19 +118,6 @@ def leave_one_out(args: argparse.Namespace) -> list[dict]:
         print(f"{place}: AP@0.5 {before['ap50']:.3f} -> {after['ap50']:.3f}",
               file=sys.stderr)
     return rows
-
-
-def machine() -> dict:
-    return {"cpu_count": os.cpu_count(), "platform": platform.platform(),
-            "python": platform.python_version()}
-
-
-def commit() -> str:
-    try:
-        return subprocess.run(["git", "-C", str(ROOT), "rev-parse", "--short", "HEAD"],
-                              capture_output=True, text=True, check=True).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
 
 
 def print_rows(rows: list[dict]) -> None:

@@ -123,12 +123,6 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             det_cfg = (task.config if isinstance(task, DetectorTask) else task.config.detector)
         elif cfg.stage == "detector":
             task = DetectorTask(det_cfg, classes, job.weights)
-            if job.init_detector is not None:
-                source = resolve_checkpoint(job.init_detector)
-                shared = task.init_detector(load_checkpoint(source), str(source))
-                fresh = [c for c in classes if c not in shared]
-                note(f"detector initialised from {source}"
-                     + (f" (new classes, from scratch: {', '.join(fresh)})" if fresh else ""))
         else:
             if cfg.stage == ASSOCIATION_STAGE and job.init_detector is None:
                 raise RunError("stage 'association' trains on a frozen detector: give "
@@ -141,10 +135,12 @@ def train_run(job: TrainJob, ctx: DistributedContext, progress: Any = None,
             else:
                 task = GeoGraphTask(job.model, classes, job.weights, seed=cfg.seed,
                                     calibrate_edges=cfg.calibrate_edges)
-            if job.init_detector is not None:
-                source = resolve_checkpoint(job.init_detector)
-                task.init_detector(load_checkpoint(source), str(source))
-                note(f"detector initialised from {source}")
+        if not job.resume and job.init_detector is not None:
+            source = resolve_checkpoint(job.init_detector)
+            shared = task.init_detector(load_checkpoint(source), str(source))
+            fresh = [c for c in classes if c not in shared]
+            note(f"detector initialised from {source}"
+                 + (f" (new classes, from scratch: {', '.join(fresh)})" if fresh else ""))
         train_set, val_set = scene_datasets(job.dataset, cfg, det_cfg.image_size, warn,
                                             job.max_pixels)
         trainer = Trainer(task, cfg, train_set, val_set, job.out, dev, ctx,

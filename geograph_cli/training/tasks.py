@@ -142,8 +142,9 @@ class GeoGraphTask(_Task):
             load_backbone_weights(self._model.detector, config.detector, weights)
         self._loss = _GeoGraphLossModule(self._model, seed)
 
-    def init_detector(self, ckpt: Checkpoint, source: str) -> None:
-        """Start from a detector-only run's weights (same detector config required)."""
+    def init_detector(self, ckpt: Checkpoint, source: str) -> list[str]:
+        """Start from a detector-only run's weights (same detector config and classes
+        required); returns the classes carried over (all of them)."""
         if ckpt.model_kind != DETECTOR_KIND:
             raise RunError(f"{source}: --init-detector needs a detector-stage run, "
                            f"this one is {ckpt.model_kind!r}")
@@ -156,6 +157,7 @@ class GeoGraphTask(_Task):
             raise RunError(f"{source}: its detector config differs from this run's "
                            "(preset, image size or classes)")
         self._model.detector.load_state_dict(ckpt.model_state)
+        return list(self.classes)
 
     def set_config(self, config: GeoGraphConfig) -> None:
         """A new config for the same weights (e.g. a new edge calibration)."""
